@@ -1,0 +1,37 @@
+# The two commands of the README:
+#   make demo   -- the main job: synthetic room -> train casa-monosdf (cpu recipe) -> mesh -> report
+#   make test   -- the test suite
+# Both create or reuse a git-ignored .venv/ and install only what is missing.
+
+PYTHON   ?= python3
+VENV     ?= .venv
+PIP      := $(VENV)/bin/pip
+PY       := $(VENV)/bin/python
+TORCH    := torch==2.14.1 torchvision==0.29.1
+DEMO_OUT ?= demo_output
+
+.PHONY: demo test install clean-venv
+
+$(VENV)/bin/python:
+	$(PYTHON) -m venv $(VENV)
+
+# torch first, from the pinned versions (on this project's machines they come from local disk)
+$(VENV)/.torch-installed: | $(VENV)/bin/python
+	$(PIP) install --disable-pip-version-check $(TORCH)
+	touch $@
+
+# then the package with pinned dependencies (constraints.txt = the versions tested here)
+$(VENV)/.casa-installed: pyproject.toml constraints.txt $(VENV)/.torch-installed
+	$(PIP) install --disable-pip-version-check -c constraints.txt -e ".[test]"
+	touch $@
+
+install: $(VENV)/.casa-installed
+
+demo: install
+	$(VENV)/bin/casa demo --output $(DEMO_OUT)
+
+test: install
+	$(PY) -m pytest -q -p no:cacheprovider tests
+
+clean-venv:
+	rm -rf $(VENV)

@@ -1,0 +1,90 @@
+"""``casa extract-mesh``: the zero level set of a trained field, written in the metric GT frame.
+
+    casa extract-mesh --load-config OUT/.../config.yml --resolution 256 --output mesh.ply
+
+Block-wise marching cubes over the scene box (bounded memory at any resolution, CPU or GPU),
+vertices mapped field frame -> data frame -> GT frame with the transforms the dataparser
+recorded (``worldtogt``). A sidecar ``mesh.json`` records the frame, the checkpoint step and
+whether training had finished.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import time
+from pathlib import Path
+
+
+def add_parser(subparsers) -> None:
+    p = subparsers.add_parser("extract-mesh", help="extract the mesh of a trained run (metric GT frame)",
+                              description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--load-config", type=Path, required=True, help="config.yml of the run")
+    p.add_argument("--resolution", type=int, default=512, help="grid points per axis (default: %(default)s)")
+    p.add_argument("--output", type=Path, required=True, help="output mesh (.ply)")
+    p.add_argument("--block", type=int, default=64, help="cells per block edge; memory knob (default: %(default)s)")
+    p.add_argument("--device", default=None, help="cpu or cuda (default: cuda when available)")
+    p.add_argument("--frame", choices=["gt", "field"], default="gt",
+                   help="gt = metric ground-truth frame (default); field = the normalised frame of the SDF")
+    p.set_defaults(func=run)
+
+
+def extract_run_mesh(run, resolution: int, block: int = 64, frame: str = "gt", verbose: bool = True):
+    """Mesh (trimesh.Trimesh) of a loaded run's SDF over its scene box, in ``frame``."""
+    import trimesh
+
+    from casa_plugin.core.frames import apply_transform
+    from casa_plugin.core.mesh import extract_mesh
+
+    model = run.pipeline.model
+    device = str(next(model.parameters()).device)
+    aabb = model.scene_box.aabb.detach().cpu().numpy()
+    last = [0.0]
+
+    def progress(done: int, total: int) -> None:
+        if verbose and (time.time() - last[0] > 5.0 or done == total):
+            last[0] = time.time()
+            print(f"  marching cubes: block {done}/{total}", flush=True)
+
+    def sdf_fn(points):
+        return model.field.forward_geonetwork(points)[:, 0]
+
+    vertices, faces = extract_mesh(sdf_fn, aabb[0], aabb[1], resolution, block=block, device=device,
+                                   progress=progress)
+    if frame == "gt":
+        vertices = apply_transform(run.field_to_gt, vertices)
+    return trimesh.Trimesh(vertices, faces, process=False)
+
+
+def run(args) -> int:
+    from casa_plugin.cli import CasaError
+    from casa_plugin.ns.checkpoint import CheckpointError, load_run
+
+    if args.resolution < 16:
+        raise CasaError(f"--resolution {args.resolution} is too small (>= 16)")
+    try:
+        loaded = load_run(args.load_config, device=args.device)
+    except CheckpointError as err:
+        raise CasaError(str(err)) from err
+    print(f"casa extract-mesh: checkpoint {loaded.checkpoint} (step {loaded.step} of {loaded.max_num_iterations})")
+    if not loaded.finished:
+        print("casa extract-mesh: WARNING: training had not finished at this checkpoint")
+    start = time.time()
+    mesh = extract_run_mesh(loaded, args.resolution, block=args.block, frame=args.frame)
+    if len(mesh.faces) == 0:
+        raise CasaError("the zero level set does not cross the scene box: nothing to write "
+                        "(is the run trained? try a later checkpoint)")
+    args.output.parent.mkdir(parents=True, exist_ok=True)
+    tmp = args.output.with_name(args.output.name + ".tmp")
+    mesh.export(tmp, file_type="ply")
+    tmp.replace(args.output)
+    frame_text = "metric GT frame (worldtogt applied)" if args.frame == "gt" else "field (normalised) frame"
+    info = {"mesh": str(args.output), "frame": args.frame, "frame_description": frame_text,
+            "resolution": args.resolution, "checkpoint": str(loaded.checkpoint), "step": loaded.step,
+            "max_num_iterations": loaded.max_num_iterations, "training_finished": loaded.finished,
+            "num_vertices": int(len(mesh.vertices)), "num_faces": int(len(mesh.faces)),
+            "field_to_gt": loaded.field_to_gt.tolist(), "seconds": round(time.time() - start, 2)}
+    args.output.with_suffix(".json").write_text(json.dumps(info, indent=2))
+    print(f"casa extract-mesh: wrote {args.output} ({len(mesh.vertices)} vertices, {len(mesh.faces)} faces) "
+          f"in the {frame_text}")
+    return 0

@@ -1,0 +1,83 @@
+"""``casa train``: run ``ns-train`` for a casa method with a named recipe from ``configs/``.
+
+    casa train --recipe cpu --data DIR --output-dir OUT [-- any other ns-train flags]
+
+is exactly ``ns-train casa-monosdf <recipe flags> --data DIR --output-dir OUT ...`` run
+in-process (same config parsing, same trainer), with ``--vis tensorboard`` unless given.
+The config written by nerfstudio (``OUT/<experiment>/<method>/<timestamp>/config.yml``) is
+printed at the end; ``casa extract-mesh --load-config`` takes it.
+"""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+from typing import List, Optional
+
+METHODS = ("casa-monosdf",)
+
+
+def add_parser(subparsers) -> None:
+    p = subparsers.add_parser("train", help="train a casa method with a named recipe (wraps ns-train)",
+                              description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--method", default="casa-monosdf", choices=METHODS, help="registered method (default: %(default)s)")
+    p.add_argument("--recipe", default="paper", help="recipe name in configs/ (default: %(default)s); see --list-recipes")
+    p.add_argument("--list-recipes", action="store_true", help="print the recipes and their flags, then exit")
+    p.add_argument("--data", type=Path, help="dataset root (sdfstudio layout, meta_data.json)")
+    p.add_argument("--output-dir", type=Path, default=Path("outputs"), help="nerfstudio output dir (default: %(default)s)")
+    p.add_argument("--experiment-name", default=None, help="experiment name (default: the data folder name)")
+    p.add_argument("--timestamp", default="run", help="run folder name under OUT/<experiment>/<method>/ (default: %(default)s)")
+    p.add_argument("ns_train_args", nargs=argparse.REMAINDER, help="after '--': extra ns-train flags, override the recipe")
+    p.set_defaults(func=run)
+
+
+def trainer_argv(method: str, recipe: str, data: Optional[Path], output_dir: Path,
+                 experiment_name: Optional[str], timestamp: str, extra: List[str]) -> List[str]:
+    """The ns-train argument list (without the method name) that ``casa train`` runs."""
+    from casa_plugin.recipes import recipe_flags
+
+    argv = recipe_flags(recipe)
+    if data is not None:
+        argv += ["--data", str(data)]
+        argv += ["--experiment-name", experiment_name or Path(data).resolve().name]
+    argv += ["--output-dir", str(output_dir), "--timestamp", timestamp]
+    if "--vis" not in extra:
+        argv += ["--vis", "tensorboard"]
+    return argv + extra
+
+
+def build_config(method: str, argv: List[str]):
+    """Parse ``argv`` against the method's defaults exactly as ns-train would (tyro)."""
+    import tyro
+
+    from casa_plugin.ns.method_configs import method_trainer_config
+
+    return tyro.cli(type(method_trainer_config(method)), default=method_trainer_config(method), args=argv)
+
+
+def run(args) -> int:
+    from casa_plugin.cli import CasaError
+    from casa_plugin.recipes import available_recipes, load_recipe, recipe_flags
+
+    if args.list_recipes:
+        for name in available_recipes():
+            print(f"{name}: {load_recipe(name).get('description', '')}")
+            print("    " + " ".join(recipe_flags(name)))
+        return 0
+    if args.recipe not in available_recipes():
+        raise CasaError(f"unknown recipe '{args.recipe}'; available: {', '.join(available_recipes())}")
+    if args.data is None or not (args.data / "meta_data.json").is_file():
+        raise CasaError(f"--data must be a dataset folder with meta_data.json (got {args.data}); "
+                        "make one with `casa synth --output DIR`")
+    extra = list(args.ns_train_args)
+    if extra and extra[0] == "--":
+        extra = extra[1:]
+    argv = trainer_argv(args.method, args.recipe, args.data, args.output_dir, args.experiment_name,
+                        args.timestamp, extra)
+    print(f"casa train: ns-train {args.method} {' '.join(argv)}", flush=True)
+    config = build_config(args.method, argv)
+    from nerfstudio.scripts.train import main as ns_train_main
+
+    ns_train_main(config)
+    print(f"casa train: config written to {config.get_base_dir() / 'config.yml'}", flush=True)
+    return 0

@@ -1,0 +1,270 @@
+"""Data side of the plugin: the ``casa-data`` dataparser, its dataset, and a single-image pixel sampler.
+
+Input is the sdfstudio / MonoSDF layout (``meta_data.json``; see ``README.md`` and
+``shared/reference/protocols.md`` §1). Unlike nerfstudio's ``sdfstudio-data`` parser, this
+one never re-orients the poses: the field frame equals the data frame up to a recorded
+transform (identity and scale 1 unless ``--scale-factor`` says otherwise), and the
+data->metric transform ``worldtogt`` is carried in the dataparser outputs' metadata and in
+``dataparser_transforms.json``-compatible form, so that meshes can be written in the metric
+ground-truth frame (``casa_plugin.core.frames``).
+"""
+
+from __future__ import annotations
+
+import json
+import random
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Dict, List, Optional, Type, Union
+
+import numpy as np
+import torch
+from torch import Tensor
+
+from nerfstudio.cameras.cameras import Cameras, CameraType
+from nerfstudio.data.dataparsers.base_dataparser import DataParser, DataParserConfig, DataparserOutputs
+from nerfstudio.data.datasets.base_dataset import InputDataset
+from nerfstudio.data.pixel_samplers import PixelSampler, PixelSamplerConfig
+from nerfstudio.data.scene_box import SceneBox
+from nerfstudio.plugins.registry_dataparser import DataParserSpecification
+
+from casa_plugin.core.frames import homogeneous, opencv_to_opengl_c2w
+
+
+class DataFormatError(ValueError):
+    """The dataset on disk does not match the sdfstudio layout; the message says where and how to fix."""
+
+
+def _require(condition: bool, message: str) -> None:
+    if not condition:
+        raise DataFormatError(message)
+
+
+def read_meta(data_dir: Path) -> dict:
+    """Read and validate ``meta_data.json`` (keys, shapes, referenced files exist)."""
+    meta_path = Path(data_dir) / "meta_data.json"
+    _require(meta_path.is_file(), f"{meta_path} not found: expected an sdfstudio-layout dataset "
+             f"(create one with `casa synth --output {data_dir}`)")
+    try:
+        meta = json.loads(meta_path.read_text())
+    except json.JSONDecodeError as err:
+        raise DataFormatError(f"{meta_path} is not valid JSON: {err}") from err
+    for key in ("height", "width", "frames", "scene_box"):
+        _require(key in meta, f"{meta_path}: missing top-level key '{key}'")
+    _require(len(meta["frames"]) > 0, f"{meta_path}: 'frames' is empty")
+    model = meta.get("camera_model", "OPENCV")
+    _require(model in ("OPENCV", "PINHOLE"), f"{meta_path}: camera_model '{model}' unsupported (OPENCV pinhole only)")
+    for i, frame in enumerate(meta["frames"]):
+        for key in ("rgb_path", "camtoworld", "intrinsics"):
+            _require(key in frame, f"{meta_path}: frames[{i}] has no '{key}'")
+        _require(np.asarray(frame["camtoworld"]).shape == (4, 4), f"{meta_path}: frames[{i}].camtoworld is not 4x4")
+        _require(np.asarray(frame["intrinsics"]).shape in ((4, 4), (3, 3)),
+                 f"{meta_path}: frames[{i}].intrinsics is not 3x3/4x4")
+        for key in ("rgb_path", "mono_depth_path", "mono_normal_path", "sensor_depth_path"):
+            if key in frame:
+                path = Path(data_dir) / frame[key]
+                _require(path.is_file(), f"{meta_path}: frames[{i}].{key} -> {path} does not exist")
+    if "worldtogt" in meta:
+        _require(np.asarray(meta["worldtogt"]).shape == (4, 4), f"{meta_path}: worldtogt is not 4x4")
+    return meta
+
+
+def read_pairs(data_dir: Path, meta: dict) -> Optional[List[List[int]]]:
+    """Neighbouring source views per image from ``meta['pairs']``.
+
+    Accepts a file name (text, one line per image: ``ref src1 src2 ...``) or an inline
+    list of lists. Returns ``pairs[ref] = [src, ...]`` or None when absent.
+    """
+    pairs = meta.get("pairs")
+    if pairs is None:
+        return None
+    num = len(meta["frames"])
+    result: List[List[int]] = [[] for _ in range(num)]
+    if isinstance(pairs, str):
+        path = Path(data_dir) / pairs
+        _require(path.is_file(), f"meta_data.json: pairs -> {path} does not exist")
+        rows = [line.split() for line in path.read_text().splitlines() if line.strip()]
+        parsed = [[int(v) for v in row] for row in rows]
+        for row in parsed:
+            result[row[0]] = row[1:]
+    else:
+        for ref, row in enumerate(pairs):
+            result[ref] = [int(v) for v in row]
+    for ref, row in enumerate(result):
+        _require(all(0 <= v < num and v != ref for v in row), f"pairs: row {ref} has an invalid source index {row}")
+    return result
+
+
+@dataclass
+class CasaDataParserConfig(DataParserConfig):
+    """sdfstudio-layout dataparser with recorded frames (no auto-orientation)."""
+
+    _target: Type = field(default_factory=lambda: CasaDataParser)
+    data: Path = Path("data/casa-room")
+    """Dataset root (the folder holding meta_data.json)."""
+    include_mono_prior: bool = True
+    """Load the monocular depth and normal priors (mono_depth_path / mono_normal_path)."""
+    include_sensor_depth: bool = True
+    """Load sensor depth when the dataset has it (used for evaluation images only, never as a loss)."""
+    scale_factor: float = 1.0
+    """Extra scale applied to the data frame (recorded as dataparser_scale)."""
+    eval_every: int = 8
+    """Every k-th training image is also used for evaluation renders (reconstruction trains on all views)."""
+
+
+@dataclass
+class CasaDataParser(DataParser):
+    """Reads meta_data.json; the field frame = scale_factor * data frame; worldtogt recorded."""
+
+    config: CasaDataParserConfig
+
+    def _generate_dataparser_outputs(self, split: str = "train", **kwargs) -> DataparserOutputs:
+        data_dir = Path(self.config.data)
+        meta = read_meta(data_dir)
+        num = len(meta["frames"])
+        indices = list(range(num)) if split == "train" else list(range(0, num, max(1, self.config.eval_every)))
+
+        if self.config.include_mono_prior:
+            _require(bool(meta.get("has_mono_prior", False)) or all(
+                "mono_depth_path" in f and "mono_normal_path" in f for f in meta["frames"]),
+                f"{data_dir}/meta_data.json: include_mono_prior is on but the dataset has no mono priors; "
+                "pass --pipeline.datamanager.dataparser.include-mono-prior False or add the priors")
+            for i in indices:
+                frame = meta["frames"][i]
+                _require("mono_depth_path" in frame and "mono_normal_path" in frame,
+                         f"{data_dir}/meta_data.json: frames[{i}] lacks mono_depth_path/mono_normal_path")
+
+        scale = float(self.config.scale_factor)
+        frames = [meta["frames"][i] for i in indices]
+        c2w_opencv = np.stack([homogeneous(f["camtoworld"]) for f in frames])
+        c2w_gl = np.stack([opencv_to_opengl_c2w(c) for c in c2w_opencv])
+        c2w_gl[:, :3, 3] *= scale
+        intr = np.stack([homogeneous_intrinsics(f["intrinsics"]) for f in frames])
+
+        cameras = Cameras(
+            fx=torch.tensor(intr[:, 0, 0], dtype=torch.float32)[:, None],
+            fy=torch.tensor(intr[:, 1, 1], dtype=torch.float32)[:, None],
+            cx=torch.tensor(intr[:, 0, 2], dtype=torch.float32)[:, None],
+            cy=torch.tensor(intr[:, 1, 2], dtype=torch.float32)[:, None],
+            height=int(meta["height"]),
+            width=int(meta["width"]),
+            camera_to_worlds=torch.tensor(c2w_gl[:, :3, :4], dtype=torch.float32),
+            camera_type=CameraType.PERSPECTIVE,
+        )
+        aabb = torch.tensor(meta["scene_box"].get("aabb", [[-1, -1, -1], [1, 1, 1]]), dtype=torch.float32) * scale
+        has_sensor = self.config.include_sensor_depth and all("sensor_depth_path" in f for f in frames)
+
+        def paths(key: str) -> Optional[List[Path]]:
+            if not all(key in f for f in frames):
+                return None
+            return [data_dir / f[key] for f in frames]
+
+        worldtogt = homogeneous(meta.get("worldtogt", np.eye(4)))
+        return DataparserOutputs(
+            image_filenames=[data_dir / f["rgb_path"] for f in frames],
+            cameras=cameras,
+            scene_box=SceneBox(aabb=aabb),
+            dataparser_transform=torch.eye(4)[:3, :],
+            dataparser_scale=scale,
+            metadata={
+                "depth_filenames": paths("mono_depth_path") if self.config.include_mono_prior else None,
+                "normal_filenames": paths("mono_normal_path") if self.config.include_mono_prior else None,
+                "sensor_depth_filenames": paths("sensor_depth_path") if has_sensor else None,
+                "kappa_filenames": paths("kappa_path"),
+                # rotations of the OpenCV camera frames, for rotating camera-frame normal priors
+                "camera_rotations_opencv": torch.tensor(c2w_opencv[:, :3, :3], dtype=torch.float32),
+                "worldtogt": worldtogt.tolist(),
+                "image_indices": indices,
+                "pairs": read_pairs(data_dir, meta),
+                "depth_scale_to_field": scale,
+            },
+        )
+
+
+def homogeneous_intrinsics(k) -> np.ndarray:
+    """3x3 pinhole K from a 3x3 or 4x4 intrinsics matrix."""
+    k = np.asarray(k, dtype=np.float64)
+    return k[:3, :3]
+
+
+class CasaSDFDataset(InputDataset):
+    """Images plus per-pixel priors: ``depth`` (H,W) mono depth, ``normal`` (H,W,3) world-frame
+    mono normal (decoded from Omnidata's [0,1] storage and rotated by the camera rotation),
+    and ``sensor_depth`` (H,W) in field units when the dataset has it.
+
+    Every array is checked on load (shape, finiteness) with an error naming the file.
+    """
+
+    def __init__(self, dataparser_outputs: DataparserOutputs, scale_factor: float = 1.0):
+        super().__init__(dataparser_outputs, scale_factor)
+        _require(scale_factor == 1.0, "camera_res_scale_factor != 1 is not supported for prior maps; "
+                 "resize the dataset instead")
+        self.depth_filenames = self.metadata.get("depth_filenames")
+        self.normal_filenames = self.metadata.get("normal_filenames")
+        self.sensor_depth_filenames = self.metadata.get("sensor_depth_filenames")
+        self.rotations = self.metadata["camera_rotations_opencv"]
+        self.depth_scale_to_field = float(self.metadata.get("depth_scale_to_field", 1.0))
+
+    def _load_map(self, path: Path, expected_shape: tuple) -> np.ndarray:
+        array = np.load(path, allow_pickle=False)
+        _require(array.shape == expected_shape,
+                 f"{path}: shape {array.shape}, expected {expected_shape} (image height/width from meta_data.json)")
+        bad = int((~np.isfinite(array)).sum())
+        _require(bad == 0, f"{path}: {bad} NaN/Inf values; fix or regenerate this prior map")
+        return array.astype(np.float32)
+
+    def get_metadata(self, data: Dict) -> Dict:
+        idx = data["image_idx"]
+        h, w = int(self.cameras.height[idx]), int(self.cameras.width[idx])
+        out: Dict[str, Tensor] = {}
+        if self.depth_filenames is not None:
+            out["depth"] = torch.from_numpy(self._load_map(self.depth_filenames[idx], (h, w)))
+        if self.normal_filenames is not None:
+            normal = self._load_map(self.normal_filenames[idx], (3, h, w)) * 2.0 - 1.0  # Omnidata storage
+            n = torch.nn.functional.normalize(torch.from_numpy(normal).reshape(3, -1), p=2, dim=0)
+            out["normal"] = (self.rotations[idx] @ n).permute(1, 0).reshape(h, w, 3)
+        if self.sensor_depth_filenames is not None:
+            depth = self._load_map(self.sensor_depth_filenames[idx], (h, w))
+            out["sensor_depth"] = torch.from_numpy(depth * self.depth_scale_to_field)
+        return out
+
+
+@dataclass
+class SingleImagePixelSamplerConfig(PixelSamplerConfig):
+    """Pixel sampler drawing all rays of a batch from ONE image (as MonoSDF does)."""
+
+    _target: Type = field(default_factory=lambda: SingleImagePixelSampler)
+
+
+class SingleImagePixelSampler(PixelSampler):
+    """All rays of a batch come from one uniformly chosen image.
+
+    Needed by per-image depth alignments (scale-shift least squares, median scaling): they
+    are only meaningful over rays of a single image. A new image is drawn every batch.
+    """
+
+    def sample_method(
+        self,
+        batch_size: int,
+        num_images: int,
+        image_height: int,
+        image_width: int,
+        mask: Optional[Tensor] = None,
+        device: Union[torch.device, str] = "cpu",
+    ) -> Tensor:
+        image = int(torch.randint(0, num_images, (1,)).item())
+        if isinstance(mask, torch.Tensor) and not self.config.ignore_mask:
+            nonzero = torch.nonzero(mask[image, ..., 0], as_tuple=False)
+            chosen = torch.tensor(random.choices(range(len(nonzero)), k=batch_size))
+            yx = nonzero[chosen].to(device)
+        else:
+            yx = (torch.rand((batch_size, 2), device=device)
+                  * torch.tensor([image_height, image_width], device=device)).long()
+        c = torch.full((batch_size, 1), image, dtype=torch.long, device=device)
+        return torch.cat([c, yx], dim=-1)
+
+
+#: registered as ``casa-data`` under ``nerfstudio.dataparser_configs``. It lives here, not in
+#: method_configs, because nerfstudio resolves dataparser entry points while its own
+#: dataparser registry is still being imported (method_configs would import it circularly).
+casa_dataparser = DataParserSpecification(config=CasaDataParserConfig())

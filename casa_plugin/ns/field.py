@@ -1,0 +1,131 @@
+"""The plugin's SDF field: nerfstudio's ``SDFField`` (NeuS density) without the tinycudann requirement.
+
+What it changes in the host, and only that:
+
+* nerfstudio 1.1.5's ``SDFField.__init__`` builds ``tcnn.Encoding`` whenever
+  ``encoding_type == "hash"`` (its default), even with ``use_grid_feature=False``, so it
+  cannot be constructed on a machine without tinycudann (``patches/0001`` fixes the
+  host). Here the host constructor is handed a copy of the config with
+  ``encoding_type="periodic"`` (a value for which it builds nothing), and
+  ``initialize_geo_layers`` installs the grid itself: nerfstudio's ``HashEncoding`` with
+  the tcnn backend when importable and the pure-PyTorch backend otherwise, or a
+  zero-width placeholder when the grid is off (the MonoSDF-MLP setting).
+* Nothing else: positional encodings (6 frequencies for positions, 4 for view
+  directions, hard-coded in the host), the 8x256 Softplus(beta=100) geometry MLP with a
+  skip at layer 4, weight norm, the inside-outside geometric initialisation, the colour
+  MLP and the NeuS density (``LearnedVariance`` inv_s, ``get_alpha``) are the host's own
+  code, inherited — so later mechanisms (CALADT) subclass exactly the host path.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass, field
+from typing import Literal, Type
+
+import torch
+from torch import nn
+
+from nerfstudio.field_components.encodings import HashEncoding
+from nerfstudio.fields.sdf_field import SDFField, SDFFieldConfig
+
+
+class _NoGridFeature(nn.Module):
+    """Placeholder for the host's ``self.encoding`` when the grid is off (0 features)."""
+
+    n_output_dims = 0
+
+    def forward(self, positions: torch.Tensor) -> torch.Tensor:  # pragma: no cover - never called by the host
+        return positions.new_zeros((*positions.shape[:-1], 0))
+
+
+class _GridFeature(nn.Module):
+    """nerfstudio ``HashEncoding`` exposing the ``n_output_dims`` attribute the host reads."""
+
+    def __init__(self, encoding: HashEncoding) -> None:
+        super().__init__()
+        self.grid = encoding
+        self.n_output_dims = encoding.get_out_dim()
+
+    def forward(self, positions: torch.Tensor) -> torch.Tensor:
+        return self.grid(positions)
+
+
+def tcnn_available() -> bool:
+    """True when tinycudann imports (checked lazily, never at plugin import)."""
+    from nerfstudio.field_components.encodings import TCNN_EXISTS
+
+    return bool(TCNN_EXISTS)
+
+
+@dataclass
+class CasaSDFFieldConfig(SDFFieldConfig):
+    """SDF field of casa-sdf (MonoSDF / CASA-SDF paper architecture by default).
+
+    Defaults follow the paper's Implementation Details and MonoSDF's ScanNet recipe: 8-layer,
+    256-wide Softplus geometry MLP with a 256-d feature, 4-layer colour MLP, positional
+    encoding with 6 (positions) / 4 (directions) frequencies, weight norm, inside-outside
+    geometric initialisation, no feature grid.
+    """
+
+    _target: Type = field(default_factory=lambda: CasaSDFField)
+    num_layers: int = 8
+    """Number of layers of the geometry MLP (paper: 8)."""
+    hidden_dim: int = 256
+    """Width of the geometry MLP (paper: 256)."""
+    geo_feat_dim: int = 256
+    """Dimension of the geometry feature passed to the colour MLP (paper: 256)."""
+    num_layers_color: int = 4
+    """Number of layers of the colour MLP (paper: 4)."""
+    hidden_dim_color: int = 256
+    """Width of the colour MLP."""
+    bias: float = 0.9
+    """Radius of the geometric-initialisation sphere (MonoSDF ScanNet: 0.9, Replica: 0.6)."""
+    inside_outside: bool = True
+    """Indoor scene: the SDF is positive inside the initial sphere (the room's free space)."""
+    beta_init: float = 0.3
+    """Initial NeuS variance parameter: inv_s = exp(10 * beta_init) (NeuS's init_val 0.3 -> inv_s ~ 20)."""
+    use_grid_feature: bool = False
+    """Concatenate multi-resolution hash-grid features to the positional encoding (off in MonoSDF-MLP)."""
+    grid_implementation: Literal["auto", "tcnn", "torch"] = "auto"
+    """Backend of the hash grid: tcnn when importable ('auto'), or always the pure-PyTorch one."""
+
+
+class CasaSDFField(SDFField):
+    """nerfstudio ``SDFField`` that builds on CPU and GPU without tinycudann (see module docstring)."""
+
+    config: CasaSDFFieldConfig
+
+    def __init__(self, config: CasaSDFFieldConfig, *args, **kwargs) -> None:
+        # The host reads `encoding_type` only to decide whether to build tcnn.Encoding;
+        # "periodic" makes it build nothing, and initialize_geo_layers builds the grid.
+        host_config = dataclasses.replace(config, encoding_type="periodic")
+        self._grid_config = config
+        super().__init__(host_config, *args, **kwargs)
+        self.config = config
+
+    def _build_grid(self) -> nn.Module:
+        cfg = self._grid_config
+        if not cfg.use_grid_feature:
+            return _NoGridFeature()
+        if cfg.grid_implementation == "tcnn" and not tcnn_available():
+            raise RuntimeError(
+                "grid_implementation='tcnn' but tinycudann is not importable; "
+                "use --pipeline.model.sdf-field.grid-implementation torch (or auto)"
+            )
+        use_tcnn = cfg.grid_implementation == "tcnn" or (cfg.grid_implementation == "auto" and tcnn_available())
+        encoding = HashEncoding(
+            num_levels=cfg.num_levels,
+            min_res=cfg.base_res,
+            max_res=cfg.max_res,
+            log2_hashmap_size=cfg.log2_hashmap_size,
+            features_per_level=cfg.features_per_level,
+            implementation="tcnn" if use_tcnn else "torch",
+            # the torch backend interpolates linearly only
+            interpolation=("Smoothstep" if cfg.smoothstep else "Linear") if use_tcnn else None,
+        )
+        return _GridFeature(encoding)
+
+    def initialize_geo_layers(self) -> None:
+        self.encoding = self._build_grid()
+        super().initialize_geo_layers()

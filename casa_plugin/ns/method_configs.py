@@ -1,0 +1,80 @@
+"""Method and dataparser specifications registered through nerfstudio's entry points.
+
+``casa-monosdf`` = the baseline with the CASA-SDF paper's recipe as defaults (240k
+iterations, 1024 rays from one image, lr warm-up 5k steps to 5e-4 then cosine to 2.5e-5,
+lambda_eik 0.05, lambda_d 0.005, lambda_n 0.003). Other recipes (``configs/*.toml``) are
+flag sets over these defaults; ``casa train --recipe NAME`` expands them.
+
+Importing this module must stay cheap and must not fail for optional dependencies:
+nerfstudio loads every plugin's entry points on every ``ns-train`` call.
+"""
+
+from __future__ import annotations
+
+import torch
+
+from nerfstudio.configs.base_config import MachineConfig, ViewerConfig
+from nerfstudio.engine.optimizers import AdamOptimizerConfig
+from nerfstudio.engine.schedulers import CosineDecaySchedulerConfig
+from nerfstudio.engine.trainer import TrainerConfig
+from nerfstudio.pipelines.base_pipeline import VanillaPipelineConfig
+from nerfstudio.plugins.types import MethodSpecification
+
+from casa_plugin.ns.data import CasaDataParserConfig
+from casa_plugin.ns.datamanager import CasaDataManagerConfig
+from casa_plugin.ns.model import CasaMonoSDFModelConfig
+
+#: the paper's schedule: warm-up to 5e-4 over 5k steps, cosine to 2.5e-5 (= 0.05 x 5e-4) at 240k
+PAPER_MAX_STEPS = 240_000
+
+
+def default_device() -> str:
+    """CUDA when present, else CPU (nerfstudio's own default is always 'cuda')."""
+    return "cuda" if torch.cuda.is_available() else "cpu"
+
+
+def monosdf_trainer_config(method_name: str = "casa-monosdf") -> TrainerConfig:
+    """The baseline's full TrainerConfig with the paper recipe."""
+    return TrainerConfig(
+        method_name=method_name,
+        steps_per_eval_image=5000,
+        steps_per_eval_batch=5000,
+        steps_per_save=10000,
+        steps_per_eval_all_images=1_000_000,
+        max_num_iterations=PAPER_MAX_STEPS,
+        mixed_precision=False,
+        machine=MachineConfig(device_type=default_device()),
+        pipeline=VanillaPipelineConfig(
+            datamanager=CasaDataManagerConfig(
+                dataparser=CasaDataParserConfig(),
+                train_num_rays_per_batch=1024,
+                eval_num_rays_per_batch=1024,
+            ),
+            model=CasaMonoSDFModelConfig(eval_num_rays_per_chunk=1024),
+        ),
+        optimizers={
+            "fields": {
+                "optimizer": AdamOptimizerConfig(lr=5e-4, eps=1e-15),
+                "scheduler": CosineDecaySchedulerConfig(
+                    warm_up_end=5000, learning_rate_alpha=0.05, max_steps=PAPER_MAX_STEPS
+                ),
+            },
+        },
+        viewer=ViewerConfig(num_rays_per_chunk=1 << 12),
+        vis="viewer",
+    )
+
+
+#: method name -> factory of its default TrainerConfig (one place; the entry points use it too)
+METHOD_FACTORIES = {"casa-monosdf": monosdf_trainer_config}
+
+
+def method_trainer_config(name: str) -> TrainerConfig:
+    """A fresh default TrainerConfig of a registered casa method."""
+    return METHOD_FACTORIES[name](name)
+
+
+casa_monosdf = MethodSpecification(
+    config=monosdf_trainer_config(),
+    description="CASA-SDF baseline: NeuS + monocular depth/normal priors (MonoSDF recipe), pure PyTorch.",
+)

@@ -1,0 +1,153 @@
+"""``casa-monosdf``: the MonoSDF-style baseline on nerfstudio's NeuS model.
+
+One training step, top to bottom (all but the prior losses are the host's NeuS code):
+sample (NeuSSampler) -> field (sdf, normals, NeuS alpha) -> weights -> render (rgb, depth,
+normal) -> losses: L_rgb + lambda_eik L_eik + mean_r w(r) (lambda_n L_normal(r) + lambda_d L_depth(r)).
+
+The baseline's per-ray prior weight w(r) is 1 (``prior_weights`` returns None). CASA-SDF's
+model subclasses this one and overrides ``prior_weights`` (SAUA) and the field (CALADT);
+with those switched off the two models run exactly the same code.
+"""
+
+from __future__ import annotations
+
+import contextlib
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Dict, Iterator, Literal, Optional, Tuple, Type
+
+import torch
+from torch import Tensor
+
+from nerfstudio.models.neus import NeuSModel, NeuSModelConfig
+from nerfstudio.utils.rich_utils import CONSOLE
+
+from casa_plugin.core import priors
+from casa_plugin.ns.field import CasaSDFFieldConfig
+
+
+@dataclass
+class CasaMonoSDFModelConfig(NeuSModelConfig):
+    """MonoSDF-style baseline: NeuS density + monocular depth/normal priors, indoor settings.
+
+    Defaults are the CASA-SDF paper's recipe (Implementation Details); ``configs/*.toml``
+    holds the named recipes (e.g. ``cpu``) as flag sets over these defaults.
+    """
+
+    _target: Type = field(default_factory=lambda: CasaMonoSDFModel)
+    sdf_field: CasaSDFFieldConfig = field(default_factory=CasaSDFFieldConfig)
+    """SDF field (pure-PyTorch capable; paper architecture by default)."""
+    background_model: Literal["grid", "mlp", "none"] = "none"
+    """Indoor scenes are closed: no background model (MonoSDF)."""
+    eikonal_loss_mult: float = 0.05
+    """lambda_eik, weight of the eikonal loss (paper: 0.05)."""
+    mono_normal_loss_mult: float = 0.003
+    """lambda_n, weight of the monocular normal loss (paper: 0.003; MonoSDF with l1-cos: 0.05)."""
+    mono_depth_loss_mult: float = 0.005
+    """lambda_d, weight of the monocular depth loss (paper: 0.005; MonoSDF with scale-shift: 0.1)."""
+    normal_loss: Literal["cosine", "l1-cos"] = "cosine"
+    """Normal prior loss per ray: 'cosine' = |1 - n_hat.N| (paper); 'l1-cos' = ||N - n_hat||_1 + 1 - n_hat.N
+    (MonoSDF / nerfstudio's monosdf_normal_loss)."""
+    depth_loss: Literal["median-l1", "scale-shift"] = "median-l1"
+    """Depth prior loss per ray: 'median-l1' = |s_i D_hat - D| with per-image median scaling (paper);
+    'scale-shift' = 0.5 (s_i D + t_i - (50 D_hat + 0.5))^2 with per-image least squares (MonoSDF).
+    Both align per image, so rays of a batch should come from one image (the default sampler does this)."""
+    cos_anneal_end: int = 50000
+    """Steps over which NeuS's cos-anneal ratio grows from 0 to 1 (hard-coded 50000 in the host)."""
+    num_samples: int = 64
+    """Uniform samples per ray of the NeuS sampler."""
+    num_samples_importance: int = 64
+    """Importance samples per ray of the NeuS sampler."""
+    lpips_alexnet_weights: Optional[Path] = None
+    """Local torchvision AlexNet weights (alexnet-owt-7be5be79.pth) for LPIPS; without it LPIPS is
+    reported as unavailable (nothing is downloaded)."""
+
+
+@contextlib.contextmanager
+def _offline_lpips(weights: Optional[Path]) -> Iterator[None]:
+    """While the host's populate_modules runs, make torchmetrics' LPIPS constructor offline.
+
+    ``SurfaceModel.populate_modules`` imports and instantiates
+    ``torchmetrics.image.lpip.LearnedPerceptualImagePatchSimilarity`` (which downloads AlexNet)
+    inside the function; substituting the attribute for the duration of that call is the
+    narrowest way to keep the host's code path (see patches/0003 for the upstream fix).
+    """
+    import torchmetrics.image.lpip as lpip_module
+
+    from casa_plugin.ns.lpips import OfflineLPIPS
+
+    original = lpip_module.LearnedPerceptualImagePatchSimilarity
+    lpip_module.LearnedPerceptualImagePatchSimilarity = lambda *args, **kwargs: OfflineLPIPS(weights)  # type: ignore
+    try:
+        yield
+    finally:
+        lpip_module.LearnedPerceptualImagePatchSimilarity = original
+
+
+class CasaMonoSDFModel(NeuSModel):
+    """NeuS + monocular priors (MonoSDF recipe), per-ray prior losses."""
+
+    config: CasaMonoSDFModelConfig
+
+    def populate_modules(self) -> None:
+        with _offline_lpips(self.config.lpips_alexnet_weights):
+            super().populate_modules()
+        self.anneal_end = self.config.cos_anneal_end
+        if not self.lpips.available:
+            CONSOLE.print(f"[yellow]LPIPS unavailable: {self.lpips.reason}")
+
+    def get_param_groups(self):
+        groups = super().get_param_groups()
+        if self.config.background_model == "none":
+            groups.pop("field_background")  # the host's frozen placeholder; nothing to optimise
+        return groups
+
+    # ------------------------------------------------------------------ losses
+
+    def prior_weights(self, outputs: Dict[str, Tensor], batch: Dict[str, Tensor]) -> Optional[Tensor]:
+        """Per-ray prior weight w(r), shape (R,), or None for w = 1 (the baseline)."""
+        return None
+
+    def prior_losses_per_ray(self, outputs: Dict[str, Tensor], batch: Dict[str, Tensor]) -> Dict[str, Tensor]:
+        """Unweighted per-ray prior losses {'normal_loss': (R,), 'depth_loss': (R,)} (those enabled)."""
+        losses: Dict[str, Tensor] = {}
+        if "normal" in batch and self.config.mono_normal_loss_mult > 0.0:
+            normal_prior = batch["normal"].to(self.device)
+            form = priors.normal_loss_cosine if self.config.normal_loss == "cosine" else priors.normal_loss_l1_cos
+            losses["normal_loss"] = form(outputs["normal"], normal_prior)
+        if "depth" in batch and self.config.mono_depth_loss_mult > 0.0:
+            depth_prior = batch["depth"].to(self.device).reshape(-1)
+            depth_pred = outputs["depth"].reshape(-1)
+            image_ids = batch["indices"][:, 0].to(self.device)
+            if self.config.depth_loss == "median-l1":
+                losses["depth_loss"] = priors.depth_loss_median_l1(depth_pred, depth_prior, image_ids)
+            else:
+                losses["depth_loss"] = priors.depth_loss_scale_shift(depth_pred, depth_prior, image_ids)
+        return losses
+
+    def get_loss_dict(self, outputs, batch, metrics_dict=None) -> Dict[str, Tensor]:
+        image = batch["image"].to(self.device)
+        pred_image, image = self.renderer_rgb.blend_background_for_loss_computation(
+            pred_image=outputs["rgb"], pred_accumulation=outputs["accumulation"], gt_image=image
+        )
+        loss_dict = {"rgb_loss": self.rgb_loss(image, pred_image)}
+        if not self.training:
+            return loss_dict
+        loss_dict["eikonal_loss"] = priors.eikonal_loss(outputs["eik_grad"]).mean() * self.config.eikonal_loss_mult
+        per_ray = self.prior_losses_per_ray(outputs, batch)
+        weights = self.prior_weights(outputs, batch)
+        mults = {"normal_loss": self.config.mono_normal_loss_mult, "depth_loss": self.config.mono_depth_loss_mult}
+        for name, loss in per_ray.items():
+            weighted = loss if weights is None else weights * loss
+            loss_dict[name] = weighted.mean() * mults[name]
+        return loss_dict
+
+    # ------------------------------------------------------------------ metrics
+
+    def get_image_metrics_and_images(
+        self, outputs: Dict[str, Tensor], batch: Dict[str, Tensor]
+    ) -> Tuple[Dict[str, float], Dict[str, Tensor]]:
+        metrics, images = super().get_image_metrics_and_images(outputs, batch)
+        if not self.lpips.available:
+            metrics.pop("lpips", None)  # unavailable is absent, never NaN
+        return metrics, images
