@@ -1,0 +1,61 @@
+"""``casa synth``: generate a synthetic indoor dataset (sdfstudio / MonoSDF layout).
+
+Example::
+
+    casa synth --output data/synth_room --preset room --seed 0
+    casa synth --output /tmp/tiny --preset tiny --seed 3 --width 96 --height 72 --force
+"""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+DESCRIPTION = """\
+Generate a synthetic indoor scene (analytic boxes/cylinders in a room, metric GT) and
+write it as an sdfstudio/MonoSDF dataset: RGB images, sensor depth in normalised units,
+SIMULATED Omnidata-like monocular depth/normal priors (documented error model in
+meta_data.json), a simulated AngMF-like kappa, per-pixel prior error masks, pairs.txt
+and the metric GT mesh gt_mesh.ply. The same --seed gives byte-identical files.
+
+presets:
+  tiny  3 x 3 x 2.5 m room, one block, one thin pole; default 10 views at 64x48 (seconds)
+  room  4.0 x 3.6 x 2.6 m room with table, chairs, lamp, shelf, frame; default 40 views
+        at 160x120 (MonoSDF's real data is 384x384: use --width/--height)
+"""
+
+
+def add_parser(subparsers) -> argparse.ArgumentParser:
+    p = subparsers.add_parser(
+        "synth",
+        help="generate a synthetic indoor dataset with GT and simulated monocular priors",
+        description=DESCRIPTION,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    p.add_argument("--output", "-o", required=True, type=Path, metavar="DIR",
+                   help="dataset folder to create (must be absent or empty unless --force)")
+    p.add_argument("--preset", choices=["tiny", "room"], default="room", help="scene preset (default: room)")
+    p.add_argument("--seed", type=int, default=0, help="random seed: layout jitter, cameras, priors (default: 0)")
+    p.add_argument("--width", type=int, default=None, metavar="W",
+                   help="image width in pixels (default: the preset's; alone, keeps the preset's aspect ratio)")
+    p.add_argument("--height", type=int, default=None, metavar="H",
+                   help="image height in pixels (default: the preset's; alone, keeps the preset's aspect ratio)")
+    p.add_argument("--num-views", type=int, default=None, metavar="K", help="number of images (default: the preset's)")
+    p.add_argument("--force", action="store_true",
+                   help="replace DIR if it already holds a dataset (a folder with meta_data.json)")
+    p.set_defaults(func=run)
+    return p
+
+
+def run(args: argparse.Namespace) -> int:
+    from casa_plugin.cli import CasaError
+    from casa_plugin.synth import DatasetExistsError, SynthConfigError, generate_dataset
+
+    try:
+        generate_dataset(args.output, preset=args.preset, seed=args.seed, width=args.width, height=args.height,
+                         num_views=args.num_views, force=args.force)
+    except (DatasetExistsError, SynthConfigError) as err:
+        raise CasaError(str(err)) from None
+    except OSError as err:
+        raise CasaError(f"could not write the dataset to {args.output}: {err}; check the path and free disk space") from None
+    return 0

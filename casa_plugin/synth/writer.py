@@ -1,0 +1,365 @@
+"""``generate_dataset``: build a synthetic scene and write it in the sdfstudio/MonoSDF layout.
+
+Output folder (all per-frame files are prefixed with the zero-padded frame index)::
+
+    meta_data.json              cameras (normalised frame), scene box, casa_synth record
+    pairs.txt                   "ref src1 src2 ..." (zero-padded indices), <= 8 sources
+    gt_mesh.ply                 GT surface, METRIC GT frame, binary PLY
+    000000_rgb.png              (H, W, 3) uint8 RGB (stored as cv2 BGR PNG)
+    000000_sensor_depth.npy     (H, W) float32, z-depth in NORMALISED units (metric * s)
+    000000_depth.npy            (H, W) float32, simulated monocular depth (affine-invariant)
+    000000_normal.npy           (3, H, W) float32 in [0, 1], simulated normal, camera frame, (n+1)/2
+    000000_kappa.npy            (H, W) float32 in [1.01, 100], simulated AngMF-like kappa
+    000000_prior_error.npy      (H, W) uint8, 1 where the prior is wrong
+    000000_primitive_id.npy     (H, W) int16, GT primitive id (index into casa_synth/primitives)
+    000000_gt_normal.npy        (3, H, W) float32, GT unit normal, WORLD frame, facing the camera
+
+Normalisation: ``x_n = s (x_gt - c)``, ``c`` the room centre, ``s = 2 / (1.1 max extent)``;
+``worldtogt = [[1/s, 0, 0, c_x], [0, 1/s, 0, c_y], [0, 0, 1/s, c_z], [0, 0, 0, 1]]`` maps
+normalised -> metric. ``camtoworld`` (OpenCV axes) is normalised: centre ``s (C - c)``,
+rotation unchanged.
+
+Determinism: every random draw comes from ``numpy.random.default_rng([seed, stream, ...])``
+(independent named streams, so e.g. the layout does not depend on the number of views);
+floats in JSON are rounded to 12 significant digits and keys sorted, and the renderer
+uses the rounded camera values, so the same seed gives the same bytes for every file.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import shutil
+import time
+from pathlib import Path
+from typing import Dict, List, Optional, Sequence
+
+import numpy as np
+
+from . import priors as priors_mod
+from .cameras import HFOV_DEG, Camera, sample_cameras
+from .render import ValueNoise, render_geometry, render_view
+from .scene import PRESET_LAYOUTS, gt_mesh
+
+GENERATOR_VERSION = "casa-synth 1.0"
+
+#: public preset table: name -> defaults and a one-line description
+PRESETS: Dict[str, Dict] = {
+    "tiny": {
+        "description": "3 x 3 x 2.5 m room, one table-like block and one thin pole (tests; seconds)",
+        "width": PRESET_LAYOUTS["tiny"][1],
+        "height": PRESET_LAYOUTS["tiny"][2],
+        "num_views": PRESET_LAYOUTS["tiny"][3],
+    },
+    "room": {
+        "description": "4.0 x 3.6 x 2.6 m room: table, two chairs, floor lamp, shelf, picture frame",
+        "width": PRESET_LAYOUTS["room"][1],
+        "height": PRESET_LAYOUTS["room"][2],
+        "num_views": PRESET_LAYOUTS["room"][3],
+    },
+}
+
+# independent RNG streams: default_rng([seed, STREAM, ...])
+STREAM_LAYOUT, STREAM_TEXTURE, STREAM_CAMERAS, STREAM_PRIOR, STREAM_IMAGE_NOISE = 0, 1, 2, 3, 4
+#: std of the additive RGB noise (in [0, 1] units, ~1 grey level)
+IMAGE_NOISE_STD = 0.004
+#: RGB supersampling factor (S x S rays per pixel)
+SUPERSAMPLE = 3
+#: pairs.txt: at most this many sources, each with co-visibility >= MIN_COVISIBILITY
+MAX_PAIRS, MIN_COVISIBILITY = 8, 0.05
+
+
+class SynthConfigError(ValueError):
+    """Invalid generator arguments (preset, sizes)."""
+
+
+class DatasetExistsError(FileExistsError):
+    """The output folder exists and must not be replaced."""
+
+
+# ------------------------------------------------------------------------- helpers
+def round12(x: float) -> float:
+    """Round to 12 significant digits (and turn -0.0 into 0.0) for stable JSON bytes."""
+    return float(f"{float(x):.12g}") + 0.0
+
+
+def _jsonable(obj):
+    if isinstance(obj, dict):
+        return {str(k): _jsonable(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [_jsonable(v) for v in obj]
+    if isinstance(obj, np.ndarray):
+        return _jsonable(obj.tolist())
+    if isinstance(obj, (bool, np.bool_)):
+        return bool(obj)
+    if isinstance(obj, (int, np.integer)):
+        return int(obj)
+    if isinstance(obj, (float, np.floating)):
+        if not math.isfinite(float(obj)):
+            raise ValueError(f"non-finite float {obj} in meta data")
+        return round12(obj)
+    return obj
+
+
+def write_json(path: Path, obj) -> None:
+    """Sorted keys, 2-space indent, 12-significant-digit floats, trailing newline."""
+    path.write_text(json.dumps(_jsonable(obj), sort_keys=True, indent=2) + "\n")
+
+
+def _round_matrix(m: np.ndarray) -> np.ndarray:
+    return np.vectorize(round12)(np.asarray(m, dtype=np.float64))
+
+
+def covisibility(points: np.ndarray, cam: Camera, depth: np.ndarray, rel_tol: float = 0.03,
+                 abs_tol: float = 0.01) -> float:
+    """Fraction of world points (N, 3) seen by ``cam``: inside the image and passing
+    ``|z - depth[pixel]| <= rel_tol z + abs_tol`` against its GT z-depth (H, W) (metric).
+
+    The tolerance absorbs the depth change within a pixel on grazing surfaces (the point
+    is compared with the depth at the pixel centre); real occluders are much nearer.
+    """
+    u, v, z = cam.project(points)
+    ok = (z > 1e-6) & (u >= 0) & (u < cam.width) & (v >= 0) & (v < cam.height)
+    if not np.any(ok):
+        return 0.0
+    j = np.floor(u[ok]).astype(np.int64)
+    i = np.floor(v[ok]).astype(np.int64)
+    zz = z[ok]
+    vis = np.abs(zz - depth[i, j]) <= rel_tol * zz + abs_tol
+    return float(np.count_nonzero(vis)) / float(points.shape[0])
+
+
+def compute_pairs(cams: Sequence[Camera], depths: Sequence[np.ndarray], stride: int = 2) -> List[List[int]]:
+    """For each reference view, up to MAX_PAIRS sources ranked by co-visibility (desc)."""
+    pairs = []
+    for i, cam in enumerate(cams):
+        u, v = np.meshgrid(np.arange(0, cam.width, stride) + 0.5, np.arange(0, cam.height, stride) + 0.5)
+        t = depths[i][::stride, ::stride]
+        pts = cam.C[None, :] + t.reshape(-1, 1) * cam.rays(u, v).reshape(-1, 3)
+        scores = []
+        for j, other in enumerate(cams):
+            if j != i:
+                c = covisibility(pts, other, depths[j])
+                if c >= MIN_COVISIBILITY:
+                    scores.append((-round(c, 9), j))
+        pairs.append([j for _, j in sorted(scores)[:MAX_PAIRS]])
+    return pairs
+
+
+def _check_output(output: Path, force: bool) -> None:
+    if output.exists() and not output.is_dir():
+        raise DatasetExistsError(f"output path {output} exists and is not a folder; choose another output folder")
+    if output.is_dir() and any(output.iterdir()):
+        if not force:
+            raise DatasetExistsError(
+                f"output folder {output} is not empty; pass --force (force=True) to replace it, "
+                "or choose another output folder")
+        if not (output / "meta_data.json").is_file():
+            # --force replaces datasets, never arbitrary folders (protects e.g. --output ~)
+            raise DatasetExistsError(
+                f"refusing to replace {output}: it is not empty and has no meta_data.json, so it does not look "
+                "like a dataset; empty or remove it yourself, or choose another output folder")
+
+
+def _resolve_size(preset: str, width: Optional[int], height: Optional[int], num_views: Optional[int]):
+    d = PRESETS[preset]
+    if width is None and height is None:
+        width, height = d["width"], d["height"]
+    elif height is None:
+        height = int(round(width * d["height"] / d["width"]))
+    elif width is None:
+        width = int(round(height * d["width"] / d["height"]))
+    if num_views is None:
+        num_views = d["num_views"]
+    for name, val, lo, hi in (("width", width, 16, 4096), ("height", height, 16, 4096), ("num_views", num_views, 1, 10000)):
+        if isinstance(val, bool) or not isinstance(val, (int, np.integer)) or not lo <= int(val) <= hi:
+            raise SynthConfigError(f"{name} must be an integer in [{lo}, {hi}], got {val!r}")
+    return int(width), int(height), int(num_views)
+
+
+# --------------------------------------------------------------------------- main
+def generate_dataset(output: Path, preset: str = "room", seed: int = 0, width: Optional[int] = None,
+                     height: Optional[int] = None, num_views: Optional[int] = None, force: bool = False,
+                     verbose: bool = True) -> Path:
+    """Generate a synthetic indoor dataset in ``output`` and return its path.
+
+    Args:
+        output: dataset folder; must be absent or empty unless ``force`` (then it must be
+            a previous dataset, i.e. contain ``meta_data.json``).
+        preset: ``"tiny"`` or ``"room"`` (see :data:`PRESETS`).
+        seed: non-negative integer; the same seed gives byte-identical files.
+        width, height: image size; if only one is given the other keeps the preset's
+            aspect ratio. num_views: number of images.
+        force: replace an existing dataset.
+        verbose: print one progress line per stage / per batch of images.
+    Raises:
+        SynthConfigError: bad preset/sizes/seed. DatasetExistsError: output not replaceable.
+    """
+    import cv2
+
+    t_start = time.perf_counter()
+    log = (lambda msg: print(f"casa synth: {msg}", flush=True)) if verbose else (lambda msg: None)
+    if preset not in PRESETS:
+        raise SynthConfigError(f"unknown preset {preset!r}; choose one of {', '.join(sorted(PRESETS))}")
+    if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or seed < 0:
+        raise SynthConfigError(f"seed must be a non-negative integer, got {seed!r}")
+    seed = int(seed)
+    width, height, num_views = _resolve_size(preset, width, height, num_views)
+    output = Path(output).expanduser().absolute()
+    _check_output(output, force)
+    output.parent.mkdir(parents=True, exist_ok=True)
+
+    # write into a hidden sibling and rename at the end, so that an interrupted run never
+    # leaves a folder that looks like a complete dataset
+    tmp = output.parent / f".{output.name}.synth-tmp-{os.getpid()}"
+    if tmp.exists():
+        shutil.rmtree(tmp)
+    tmp.mkdir()
+    try:
+        meta = _generate_into(tmp, preset, seed, width, height, num_views, log, cv2)
+        if output.exists():
+            old = output.parent / f".{output.name}.synth-old-{os.getpid()}"
+            os.replace(output, old)
+            os.replace(tmp, output)
+            shutil.rmtree(old)
+        else:
+            os.replace(tmp, output)
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+    log(f"done: {len(meta['frames'])} views in {time.perf_counter() - t_start:.1f} s -> {output}")
+    return output
+
+
+def _generate_into(folder: Path, preset: str, seed: int, width: int, height: int, num_views: int, log, cv2) -> Dict:
+    build_layout = PRESET_LAYOUTS[preset][0]
+    log(f"preset={preset} seed={seed} {width}x{height} views={num_views} -> {folder.name}")
+
+    # ---- 1. scene
+    layout = build_layout(np.random.default_rng([seed, STREAM_LAYOUT]))
+    prims = layout.primitives
+    for pid, prim in enumerate(prims):
+        prim.parent = pid
+    noise = ValueNoise(np.random.default_rng([seed, STREAM_TEXTURE]))
+    thin_ids = np.array([p.kind == "thin" for p in prims])
+    centre = np.array([round12(x) for x in layout.room_centre])
+    scale = round12(2.0 / (1.1 * float(np.max(layout.room_extent))))
+    log(f"[1/5] scene: {len(prims)} primitives ({int(thin_ids.sum())} thin), "
+        f"room {' x '.join(f'{e:.2f}' for e in layout.room_extent)} m, scale {scale:.6f}")
+
+    # ---- 2. cameras: sample in metric, record normalised (rounded), render from the record
+    raw = sample_cameras(layout, num_views, width, height, np.random.default_rng([seed, STREAM_CAMERAS]))
+    fx = round12(raw[0].fx)
+    cams: List[Camera] = []
+    c2w_norm: List[np.ndarray] = []
+    for cam in raw:
+        m = np.eye(4)
+        m[:3, :3] = cam.R
+        m[:3, 3] = scale * (cam.C - centre)
+        m = _round_matrix(m)
+        c2w_norm.append(m)
+        cams.append(Camera(width, height, fx, fx, width / 2.0, height / 2.0, m[:3, :3].copy(),
+                           m[:3, 3] / scale + centre))
+    log(f"[2/5] cameras: {num_views} views, hfov {HFOV_DEG:.0f} deg, f = {fx:.3f} px")
+
+    # ---- 3. render GT + priors per view
+    depths: List[np.ndarray] = []
+    frames: List[Dict] = []
+    frame_records: List[Dict] = []
+    every = max(1, min(10, num_views // 4))
+    intrinsics = [[fx, 0.0, width / 2.0, 0.0], [0.0, fx, height / 2.0, 0.0], [0.0, 0.0, 1.0, 0.0], [0.0, 0.0, 0.0, 1.0]]
+    for k, cam in enumerate(cams):
+        gt = render_view(prims, cam, noise, supersample=SUPERSAMPLE)
+        depths.append(gt["depth"])
+        rng_prior = np.random.default_rng([seed, STREAM_PRIOR, k])
+        prior_prims, edits = priors_mod.prior_scene(prims, rng_prior)
+        prior = render_geometry(prior_prims, cam)
+        parent_ids = np.array([p.parent for p in prior_prims], dtype=np.int64)
+        pri = priors_mod.make_priors(gt, prior, parent_ids, thin_ids, cam, scale, rng_prior)
+
+        rng_img = np.random.default_rng([seed, STREAM_IMAGE_NOISE, k])
+        rgb = np.clip(gt["rgb"] + rng_img.normal(0.0, IMAGE_NOISE_STD, gt["rgb"].shape), 0.0, 1.0)
+        rgb8 = np.round(rgb * 255.0).astype(np.uint8)
+        stem = f"{k:06d}"
+        names = {
+            "rgb_path": f"{stem}_rgb.png",
+            "mono_depth_path": f"{stem}_depth.npy",
+            "mono_normal_path": f"{stem}_normal.npy",
+            "sensor_depth_path": f"{stem}_sensor_depth.npy",
+            "kappa_path": f"{stem}_kappa.npy",
+            "prior_error_mask_path": f"{stem}_prior_error.npy",
+            "primitive_id_path": f"{stem}_primitive_id.npy",
+            "gt_normal_path": f"{stem}_gt_normal.npy",
+        }
+        if not cv2.imwrite(str(folder / names["rgb_path"]), cv2.cvtColor(rgb8, cv2.COLOR_RGB2BGR)):
+            raise OSError(f"could not write {folder / names['rgb_path']}")
+        np.save(folder / names["sensor_depth_path"], (gt["depth"] * scale).astype(np.float32))
+        np.save(folder / names["mono_depth_path"], pri["mono_depth"])
+        np.save(folder / names["mono_normal_path"], pri["mono_normal"])
+        np.save(folder / names["kappa_path"], pri["kappa"])
+        np.save(folder / names["prior_error_mask_path"], pri["prior_error"])
+        np.save(folder / names["primitive_id_path"], gt["ids"].astype(np.int16))
+        np.save(folder / names["gt_normal_path"], gt["normal"].transpose(2, 0, 1).astype(np.float32))
+        frames.append({**names, "camtoworld": c2w_norm[k], "intrinsics": intrinsics})
+        frame_records.append({"index": k, **pri["info"], "removed_parts": edits})
+        if (k + 1) % every == 0 or k + 1 == num_views:
+            log(f"[3/5] rendered {k + 1}/{num_views} views")
+
+    # ---- 4. pairs
+    pairs = compute_pairs(cams, depths)
+    with open(folder / "pairs.txt", "w") as f:
+        for i, src in enumerate(pairs):
+            f.write(" ".join(f"{j:06d}" for j in [i] + src) + "\n")
+    log(f"[4/5] pairs.txt: {np.mean([len(p) for p in pairs]):.1f} sources per view on average")
+
+    # ---- 5. GT mesh (metric) and meta data
+    mesh = gt_mesh(prims)
+    (folder / "gt_mesh.ply").write_bytes(mesh.export(file_type="ply", encoding="binary"))
+    log(f"[5/5] gt_mesh.ply: {len(mesh.vertices)} vertices, {len(mesh.faces)} faces (metric)")
+
+    inv_s = round12(1.0 / scale)
+    meta = {
+        "camera_model": "OPENCV",
+        "height": height,
+        "width": width,
+        "has_mono_prior": True,
+        "has_sensor_depth": True,
+        "pairs": "pairs.txt",
+        "worldtogt": [[inv_s, 0.0, 0.0, centre[0]], [0.0, inv_s, 0.0, centre[1]], [0.0, 0.0, inv_s, centre[2]],
+                      [0.0, 0.0, 0.0, 1.0]],
+        "scene_box": {"aabb": [[-1.0, -1.0, -1.0], [1.0, 1.0, 1.0]], "near": 0.05, "far": 2.5, "radius": 1.0,
+                      "collider_type": "box"},
+        "frames": frames,
+        "casa_synth": {
+            "generator_version": GENERATOR_VERSION,
+            "preset": preset,
+            "seed": seed,
+            "width": width,
+            "height": height,
+            "num_views": num_views,
+            "hfov_deg": HFOV_DEG,
+            "supersample": SUPERSAMPLE,
+            "image_noise_std": IMAGE_NOISE_STD,
+            "normalisation": {"centre": centre, "scale": scale,
+                              "formula": "x_normalised = scale * (x_gt - centre); worldtogt maps normalised -> metric"},
+            "room": {"min": layout.room_min, "max": layout.room_max},
+            "error_model": priors_mod.error_model_record(),
+            "primitives": [{"id": i, "name": p.name, "kind": p.kind, "type": p.shape, "group": p.group,
+                            "params": p.params()} for i, p in enumerate(prims)],
+            "frames": frame_records,
+            "files": {
+                "sensor_depth": "(H,W) float32 camera z-depth in normalised units (metric z-depth * scale)",
+                "mono_depth": "(H,W) float32 simulated affine-invariant monocular depth",
+                "mono_normal": "(3,H,W) float32 in [0,1]: (n+1)/2, n the simulated normal in the OpenCV camera frame",
+                "kappa": "(H,W) float32 in [1.01,100]: SIMULATED AngMF-like concentration (not AngMF)",
+                "prior_error_mask": "(H,W) uint8, 1 where the simulated prior is wrong",
+                "primitive_id": "(H,W) int16 GT primitive id (index into casa_synth.primitives)",
+                "gt_normal": "(3,H,W) float32 GT unit normal in the world frame, facing the camera",
+                "gt_mesh": "gt_mesh.ply: GT surface in METRIC GT-frame units (apply inverse worldtogt to normalise)",
+                "pairs": "pairs.txt: 'ref src1 ...' zero-padded frame indices, sources ranked by co-visibility",
+            },
+        },
+    }
+    write_json(folder / "meta_data.json", meta)
+    return meta
