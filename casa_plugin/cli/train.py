@@ -38,7 +38,7 @@ def trainer_argv(method: str, recipe: str, data: Optional[Path], output_dir: Pat
 
     argv = recipe_flags(recipe)
     if data is not None:
-        argv += ["--data", str(data)]
+        argv += ["--pipeline.datamanager.data", str(data)]  # what ns-train's --data alias sets
         argv += ["--experiment-name", experiment_name or Path(data).resolve().name]
     argv += ["--output-dir", str(output_dir), "--timestamp", timestamp]
     if "--vis" not in extra:
@@ -52,7 +52,9 @@ def build_config(method: str, argv: List[str]):
 
     from casa_plugin.ns.method_configs import method_trainer_config
 
-    return tyro.cli(type(method_trainer_config(method)), default=method_trainer_config(method), args=argv)
+    default = method_trainer_config(method)
+    # ns-train parses with FlagConversionOff (booleans take explicit True/False values)
+    return tyro.cli(tyro.conf.FlagConversionOff[type(default)], default=default, args=argv)
 
 
 def run(args) -> int:

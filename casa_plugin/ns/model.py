@@ -63,6 +63,36 @@ class CasaMonoSDFModelConfig(NeuSModelConfig):
     reported as unavailable (nothing is downloaded)."""
 
 
+class HostLPIPS:
+    """What the host's surface model calls as ``self.lpips(image, rgb)``, built offline.
+
+    A plain object, not an ``nn.Module``: the metric's network is then not part of the
+    model's state dict, so checkpoints are the same with or without local LPIPS weights
+    (and casa-monosdf / casa-sdf checkpoints load strictly into each other). The network
+    follows the device of its inputs. Unavailable -> returns NaN, which
+    ``get_image_metrics_and_images`` removes (absent, never NaN in a report).
+    """
+
+    def __init__(self, weights: Optional[Path]) -> None:
+        from casa_plugin.ns.lpips import OfflineLPIPS
+
+        self.net = OfflineLPIPS(weights)
+
+    @property
+    def available(self) -> bool:
+        return self.net.available
+
+    @property
+    def reason(self) -> str:
+        return self.net.reason
+
+    def __call__(self, img1: Tensor, img2: Tensor) -> Tensor:
+        if not self.available:
+            return torch.tensor(float("nan"))
+        self.net.to(img1.device)
+        return self.net(img1, img2)
+
+
 @contextlib.contextmanager
 def _offline_lpips(weights: Optional[Path]) -> Iterator[None]:
     """While the host's populate_modules runs, make torchmetrics' LPIPS constructor offline.
@@ -74,10 +104,8 @@ def _offline_lpips(weights: Optional[Path]) -> Iterator[None]:
     """
     import torchmetrics.image.lpip as lpip_module
 
-    from casa_plugin.ns.lpips import OfflineLPIPS
-
     original = lpip_module.LearnedPerceptualImagePatchSimilarity
-    lpip_module.LearnedPerceptualImagePatchSimilarity = lambda *args, **kwargs: OfflineLPIPS(weights)  # type: ignore
+    lpip_module.LearnedPerceptualImagePatchSimilarity = lambda *args, **kwargs: HostLPIPS(weights)  # type: ignore
     try:
         yield
     finally:

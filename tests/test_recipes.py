@@ -1,0 +1,65 @@
+"""The recipes: `paper` = the paper's Implementation Details; `cpu` parses and stays CPU-sized."""
+
+from __future__ import annotations
+
+import math
+
+import pytest
+
+from casa_plugin.cli.train import build_config, trainer_argv
+from casa_plugin.recipes import available_recipes, load_recipe, recipe_flags
+
+
+def config_for(recipe, extra=()):
+    return build_config("casa-monosdf", trainer_argv("casa-monosdf", recipe, None, "outputs", None, "t", list(extra)))
+
+
+def test_recipes_listed():
+    assert {"paper", "cpu"} <= set(available_recipes())
+    assert recipe_flags("paper") == []  # the paper's numbers are the dataclass defaults
+    with pytest.raises(KeyError, match="available"):
+        load_recipe("nope")
+
+
+def test_paper_recipe_is_the_paper():
+    c = config_for("paper")
+    model, field, dm = c.pipeline.model, c.pipeline.model.sdf_field, c.pipeline.datamanager
+    assert c.max_num_iterations == 240_000
+    assert dm.train_num_rays_per_batch == 1024
+    assert type(dm.pixel_sampler).__name__ == "SingleImagePixelSamplerConfig"
+    opt, sched = c.optimizers["fields"]["optimizer"], c.optimizers["fields"]["scheduler"]
+    assert opt.lr == 5e-4 and sched.warm_up_end == 5000 and sched.max_steps == 240_000
+    assert math.isclose(opt.lr * sched.learning_rate_alpha, 2.5e-5)
+    assert (model.eikonal_loss_mult, model.mono_depth_loss_mult, model.mono_normal_loss_mult) == (0.05, 0.005, 0.003)
+    assert (model.normal_loss, model.depth_loss) == ("cosine", "median-l1")
+    assert model.background_model == "none"
+    assert (field.num_layers, field.hidden_dim, field.geo_feat_dim) == (8, 256, 256)
+    assert (field.num_layers_color, field.hidden_dim_color) == (4, 256)
+    assert field.use_grid_feature is False and field.weight_norm and field.geometric_init and field.inside_outside
+    assert set(c.optimizers) == {"fields"}
+
+
+def test_lr_schedule_values():
+    """Warm-up to 5e-4 over 5k steps, cosine to 2.5e-5 at 240k (host CosineDecayScheduler)."""
+    import torch
+
+    c = config_for("paper")
+    param = torch.nn.Parameter(torch.zeros(1))
+    optimizer = torch.optim.Adam([param], lr=c.optimizers["fields"]["optimizer"].lr)
+    sched = c.optimizers["fields"]["scheduler"].setup().get_scheduler(optimizer, 5e-4)
+    factor = sched.lr_lambdas[0]
+    assert factor(2500) * 5e-4 == pytest.approx(2.5e-4)
+    assert factor(5000) * 5e-4 == pytest.approx(5e-4)
+    assert factor(240_000) * 5e-4 == pytest.approx(2.5e-5)
+    assert factor(122_500) * 5e-4 == pytest.approx((5e-4 + 2.5e-5) / 2)
+
+
+def test_cpu_recipe_overrides():
+    c = config_for("cpu")
+    assert c.max_num_iterations <= 5000
+    assert c.pipeline.datamanager.train_num_rays_per_batch <= 256
+    assert c.pipeline.model.sdf_field.num_layers == 2
+    assert c.pipeline.model.sdf_field.use_grid_feature is True
+    assert c.pipeline.model.sdf_field.grid_implementation == "torch"
+    # extra flags after the recipe win
+    assert config_for("cpu", ["--max-num-iterations", "7"]).max_num_iterations == 7

@@ -1,0 +1,95 @@
+"""Entry points, --help, the light import, and robustness to a broken optional dependency."""
+
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+import textwrap
+from pathlib import Path
+
+import pytest
+
+BIN = Path(sys.executable).parent
+
+
+def _run(args, env=None, timeout=300):
+    return subprocess.run(args, capture_output=True, text=True, timeout=timeout, env=env)
+
+
+@pytest.fixture(scope="module")
+def ns_train_help():
+    return _run([str(BIN / "ns-train"), "--help"])
+
+
+def test_ns_train_lists_casa_monosdf(ns_train_help):
+    assert ns_train_help.returncode == 0, ns_train_help.stderr
+    assert "casa-monosdf" in ns_train_help.stdout
+    assert "nerfacto" in ns_train_help.stdout  # the other methods are still there
+
+
+def test_method_help_documents_every_casa_option():
+    out = _run([str(BIN / "ns-train"), "casa-monosdf", "--help"])
+    assert out.returncode == 0, out.stderr
+    text = " ".join(out.stdout.split())
+    for flag, doc in [
+        ("--pipeline.model.normal-loss {cosine,l1-cos}", "|1 - n_hat.N|"),
+        ("--pipeline.model.depth-loss {median-l1,scale-shift}", "median scaling"),
+        ("--pipeline.model.cos-anneal-end INT", "cos-anneal"),
+        ("--pipeline.model.sdf-field.grid-implementation {auto,tcnn,torch}", "pure-PyTorch"),
+        ("--pipeline.model.lpips-alexnet-weights", "nothing is downloaded"),
+        ("--pipeline.datamanager.dataparser.eval-every INT", "k-th"),
+    ]:
+        assert flag in text, flag
+        assert doc in text, doc
+
+
+def test_entry_points_are_registered():
+    from importlib.metadata import entry_points
+
+    methods = {ep.name: ep.value for ep in entry_points(group="nerfstudio.method_configs")}
+    parsers = {ep.name: ep.value for ep in entry_points(group="nerfstudio.dataparser_configs")}
+    assert methods["casa-monosdf"] == "casa_plugin.ns.method_configs:casa_monosdf"
+    assert parsers["casa-data"] == "casa_plugin.ns.data:casa_dataparser"
+    spec = entry_points(group="nerfstudio.method_configs")["casa-monosdf"].load()
+    assert spec.config.method_name == "casa-monosdf"
+
+
+def test_import_casa_plugin_is_light():
+    code = "import sys, casa_plugin; print(sorted(m for m in ('torch','nerfstudio','trimesh','cv2','skimage') if m in sys.modules))"
+    out = _run([sys.executable, "-c", code])
+    assert out.returncode == 0, out.stderr
+    assert out.stdout.strip() == "[]"
+
+
+def test_casa_help_lists_subcommands():
+    out = _run([str(BIN / "casa"), "--help"])
+    assert out.returncode == 0, out.stderr
+    for sub in ("synth", "train", "extract-mesh", "demo"):
+        assert sub in out.stdout
+
+
+def test_broken_tinycudann_does_not_break_ns_train(tmp_path):
+    """A tinycudann that fails to import (e.g. no CUDA driver) breaks neither ns-train nor our field."""
+    fake = tmp_path / "tinycudann"
+    fake.mkdir()
+    (fake / "__init__.py").write_text("raise ImportError('libcuda.so.1: cannot open shared object file')\n")
+    env = dict(os.environ, PYTHONPATH=f"{tmp_path}{os.pathsep}{os.environ.get('PYTHONPATH', '')}")
+    out = _run([str(BIN / "ns-train"), "--help"], env=env)
+    assert out.returncode == 0, out.stderr
+    assert "casa-monosdf" in out.stdout and "nerfacto" in out.stdout
+    code = textwrap.dedent(
+        """
+        import torch
+        from nerfstudio.field_components.spatial_distortions import SceneContraction
+        from casa_plugin.ns.field import CasaSDFFieldConfig
+        f = CasaSDFFieldConfig(use_grid_feature=True, log2_hashmap_size=10, num_levels=4, num_layers=2,
+                               hidden_dim=16, geo_feat_dim=7).setup(
+            aabb=torch.tensor([[-1.0] * 3, [1.0] * 3]), num_images=1,
+            spatial_distortion=SceneContraction(order=float('inf')))
+        print(type(f.encoding.grid).__name__, f.encoding.grid.tcnn_encoding is None)
+        """
+    )
+    out = _run([sys.executable, "-c", code], env=env)
+    assert out.returncode == 0, out.stderr
+    assert out.stdout.split()[-2:] == ["HashEncoding", "True"]
