@@ -52,6 +52,14 @@ def test_lr_schedule_values():
     assert factor(5000) * 5e-4 == pytest.approx(5e-4)
     assert factor(240_000) * 5e-4 == pytest.approx(2.5e-5)
     assert factor(122_500) * 5e-4 == pytest.approx((5e-4 + 2.5e-5) / 2)
+    # the same schedule as nerfstudio's CosineDecayScheduler, but plain floats (checkpoint-safe)
+    from nerfstudio.engine.schedulers import CosineDecaySchedulerConfig
+
+    host = CosineDecaySchedulerConfig(warm_up_end=5000, learning_rate_alpha=0.05, max_steps=240_000).setup()
+    host_factor = host.get_scheduler(torch.optim.Adam([param], lr=5e-4), 5e-4).lr_lambdas[0]
+    for step in (0, 1, 4999, 5000, 77_777, 240_000):
+        assert factor(step) == pytest.approx(float(host_factor(step)), rel=1e-12)
+        assert type(factor(step)) is float
 
 
 def test_cpu_recipe_overrides():

@@ -36,10 +36,11 @@ def no_network(monkeypatch):
     assert attempts == []
 
 
-def tiny_config(data, out, iterations, extra=()):
+def tiny_config(data, out, iterations, extra=(), schedule_steps=None):
     argv = trainer_argv("casa-monosdf", "cpu", data, out, "tiny", "run",
                         TINY_FLAGS + ["--max-num-iterations", str(iterations), "--steps-per-save", str(iterations),
-                                      "--optimizers.fields.scheduler.max-steps", str(iterations), *extra])
+                                      "--optimizers.fields.scheduler.max-steps", str(schedule_steps or iterations),
+                                      *extra])
     return build_config("casa-monosdf", argv)
 
 
@@ -86,8 +87,8 @@ def test_ns_train_checkpoint_resume_and_extract_mesh(tiny_dataset, tmp_path, no_
     ckpts = sorted((config.get_base_dir() / "nerfstudio_models").glob("step-*.ckpt"))
     assert [c.name for c in ckpts] == ["step-000000019.ckpt"]
 
-    # resume: 10 more steps from the saved checkpoint
-    resumed = tiny_config(tiny_dataset, tmp_path / "out", 30,
+    # resume: nerfstudio runs max-num-iterations MORE steps after the loaded one (20 -> 29)
+    resumed = tiny_config(tiny_dataset, tmp_path / "out", 10, schedule_steps=30,
                           extra=["--load-dir", str(ckpts[0].parent), "--timestamp", "resumed"])
     ns_train_main(resumed)
     state = torch.load(resumed.get_base_dir() / "nerfstudio_models" / "step-000000029.ckpt",

@@ -42,6 +42,20 @@ class LoadedRun:
         return field_to_gt(worldtogt, outputs.dataparser_transform.numpy(), float(outputs.dataparser_scale))
 
 
+def _load_checkpoint(path: Path, device: str) -> dict:
+    """``torch.load(weights_only=True)``; checkpoints written with nerfstudio's own cosine
+    scheduler hold numpy float scalars in the scheduler state, so those two data-only numpy
+    types (and nothing else) are allow-listed for them."""
+    import pickle
+
+    try:
+        return torch.load(path, map_location=device, weights_only=True)
+    except pickle.UnpicklingError:
+        numpy_scalar_types = [np.core.multiarray.scalar, np.dtype, type(np.dtype(np.float64))]
+        with torch.serialization.safe_globals(numpy_scalar_types):
+            return torch.load(path, map_location=device, weights_only=True)
+
+
 def load_run(config_path: Path, device: Optional[str] = None) -> LoadedRun:
     import yaml
 
@@ -65,7 +79,7 @@ def load_run(config_path: Path, device: Optional[str] = None) -> LoadedRun:
     config.machine.device_type = "cuda" if device.startswith("cuda") else "cpu"
     pipeline = config.pipeline.setup(device=device, test_mode="inference")
     pipeline.eval()
-    state = torch.load(ckpts[-1], map_location=device, weights_only=True)
+    state = _load_checkpoint(ckpts[-1], device)
     pipeline.load_pipeline(state["pipeline"], state["step"])
     return LoadedRun(config=config, pipeline=pipeline, step=int(state["step"]), checkpoint=ckpts[-1],
                      max_num_iterations=int(config.max_num_iterations))

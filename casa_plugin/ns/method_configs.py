@@ -15,7 +15,6 @@ import torch
 
 from nerfstudio.configs.base_config import MachineConfig, ViewerConfig
 from nerfstudio.engine.optimizers import AdamOptimizerConfig
-from nerfstudio.engine.schedulers import CosineDecaySchedulerConfig
 from nerfstudio.engine.trainer import TrainerConfig
 from nerfstudio.pipelines.base_pipeline import VanillaPipelineConfig
 from nerfstudio.plugins.types import MethodSpecification
@@ -23,6 +22,7 @@ from nerfstudio.plugins.types import MethodSpecification
 from casa_plugin.ns.data import CasaDataParserConfig
 from casa_plugin.ns.datamanager import CasaDataManagerConfig
 from casa_plugin.ns.model import CasaMonoSDFModelConfig
+from casa_plugin.ns.schedulers import WarmupCosineSchedulerConfig
 
 #: the paper's schedule: warm-up to 5e-4 over 5k steps, cosine to 2.5e-5 (= 0.05 x 5e-4) at 240k
 PAPER_MAX_STEPS = 240_000
@@ -55,7 +55,7 @@ def monosdf_trainer_config(method_name: str = "casa-monosdf") -> TrainerConfig:
         optimizers={
             "fields": {
                 "optimizer": AdamOptimizerConfig(lr=5e-4, eps=1e-15),
-                "scheduler": CosineDecaySchedulerConfig(
+                "scheduler": WarmupCosineSchedulerConfig(
                     warm_up_end=5000, learning_rate_alpha=0.05, max_steps=PAPER_MAX_STEPS
                 ),
             },
