@@ -1,0 +1,195 @@
+"""SAUA: Spatially-Adaptive Uncertainty Annealing (paper Sec. "Spatially-Adaptive Uncertainty
+Annealing" and "Optimization Objective") as pure functions on tensors.
+
+The pieces, in the paper's order:
+
+* semantic uncertainty   U_sem(r)   = exp(-kappa(r) / kappa_0)           (:func:`u_sem_from_kappa`)
+  with kappa_0 the median of kappa over all training pixels               (:func:`kappa_0_median`);
+* photometric uncertainty U_photo(r) = 1 - max_v SSIM(P_ref, P_v->ref)    (``casa_plugin.core.photometric``);
+* fusion                 U_total(r) = max(U_sem(r), U_photo(r))           (:func:`fuse_uncertainty`, Eq. U_total);
+* prior weight           w_prior(r, tau) = lambda_base exp(-eta tau / (1 - U_total(r) + eps))
+                                                                           (:func:`prior_weight`, Eq. saua),
+  and the static schedules of the SAUA ablation (uniform, static threshold, inverse uncertainty).
+
+The weight multiplies the per-ray prior losses of the objective
+``L = L_rgb + lambda_eik L_eik + sum_r w_prior(r, tau) (lambda_n L_normal(r) + lambda_d L_depth(r))``.
+
+Nothing here imports nerfstudio. Tensors in, tensors out; ``kappa_0_median`` also accepts
+numpy arrays (it runs once, before training, over maps read from disk).
+"""
+
+from __future__ import annotations
+
+from typing import Iterable, Optional, Union
+
+import numpy as np
+import torch
+from torch import Tensor
+
+#: the prior-weight schedules of the paper's SAUA ablation (Table "prior-weighting schedules")
+SCHEDULES = ("uniform", "static-threshold", "inverse-uncertainty", "annealing")
+#: the uncertainty sources of the paper's ablation (Table "uncertainty sources")
+SOURCES = ("sem", "photo", "both")
+
+#: paper defaults (Implementation Details: lambda_base = 0.1, eta = 4.0, eps = 1e-3)
+LAMBDA_BASE, ETA, EPS = 0.1, 4.0, 1e-3
+#: threshold of the static-threshold schedule (the paper does not give one; 0.5 is our choice)
+THRESHOLD = 0.5
+
+ArrayLike = Union[Tensor, np.ndarray]
+
+
+def u_sem_from_kappa(kappa: Tensor, kappa_0: float) -> Tensor:
+    """Semantic uncertainty from AngMF's concentration (paper Eq. U_sem).
+
+    U_sem(r) = exp(-kappa(r) / kappa_0)
+
+    kappa in [0, inf) maps to U_sem in (0, 1]: confident pixels (large kappa, e.g. walls) give
+    U_sem -> 0, ambiguous ones (edges, thin parts, small kappa) give U_sem -> 1.
+
+    Args:
+        kappa: (...) concentration, any shape, >= 0.
+        kappa_0: normalisation constant > 0 (the dataset's median kappa, :func:`kappa_0_median`).
+    Returns:
+        (...) float tensor, same shape as ``kappa``, values in (0, 1].
+
+    Example: kappa_0 = 10, kappa = [0, 10, 30] -> U_sem = [1, e^-1, e^-3] = [1, 0.3679, 0.0498].
+    """
+    if not kappa_0 > 0:
+        raise ValueError(f"kappa_0 must be > 0, got {kappa_0}")
+    kappa = torch.as_tensor(kappa)
+    if not kappa.is_floating_point():
+        kappa = kappa.float()
+    return torch.exp(-kappa / float(kappa_0))
+
+
+def kappa_0_median(kappa_maps: Iterable[ArrayLike]) -> float:
+    """kappa_0 = median of kappa over ALL training pixels (paper, after Eq. U_sem).
+
+    Exact: the maps are flattened and concatenated (float32, 4 bytes per pixel: ~60 MB for
+    100 images of 384x384), and the median is found by selection (``numpy.partition``, O(N)).
+    For an even pixel count N the median is the mean of the two middle values (numpy's
+    convention), so that the result does not depend on the order of the images.
+
+    Args:
+        kappa_maps: iterable of (H_i, W_i) maps (torch or numpy), any number of pixels each.
+    Returns:
+        kappa_0 as a Python float.
+    Raises:
+        ValueError: no pixels, non-finite values, or a median <= 0 (U_sem would be undefined).
+
+    Example: maps [[1, 2], [3, 4]] and [[100]] -> pixels 1, 2, 3, 4, 100 -> kappa_0 = 3.
+    """
+    parts = []
+    for k in kappa_maps:
+        arr = k.detach().cpu().numpy() if isinstance(k, Tensor) else np.asarray(k)
+        parts.append(arr.astype(np.float32, copy=False).ravel())
+    if not parts or sum(p.size for p in parts) == 0:
+        raise ValueError("kappa_0_median: no pixels")
+    flat = np.concatenate(parts)
+    if not np.all(np.isfinite(flat)):
+        raise ValueError(f"kappa_0_median: {int((~np.isfinite(flat)).sum())} non-finite kappa values")
+    n = flat.size
+    hi = n // 2
+    if n % 2 == 1:
+        med = float(np.partition(flat, hi)[hi])
+    else:
+        part = np.partition(flat, [hi - 1, hi])
+        med = 0.5 * (float(part[hi - 1]) + float(part[hi]))
+    if not med > 0:
+        raise ValueError(f"kappa_0_median: the median kappa is {med}, it must be > 0")
+    return med
+
+
+def fuse_uncertainty(u_sem: Optional[Tensor], u_photo: Optional[Tensor], sources: str = "both") -> Tensor:
+    """U_total from the chosen uncertainty sources (paper Eq. U_total and its ablation).
+
+    sources = "sem":   U_total = U_sem
+    sources = "photo": U_total = U_photo
+    sources = "both":  U_total = max(U_sem, U_photo)   (conservative max fusion, the paper's choice)
+
+    Args:
+        u_sem: (...) semantic uncertainty in [0, 1] (may be None unless used).
+        u_photo: (...) photometric uncertainty in [0, 1], same shape (may be None unless used).
+        sources: one of :data:`SOURCES`.
+    Returns:
+        (...) float tensor U_total.
+
+    Example: U_sem = [0.2, 0.9], U_photo = [0.5, 0.1] -> both: [0.5, 0.9]; sem: [0.2, 0.9].
+    """
+    if sources not in SOURCES:
+        raise ValueError(f"sources must be one of {SOURCES}, got {sources!r}")
+    if sources in ("sem", "both") and u_sem is None:
+        raise ValueError(f"sources={sources!r} needs u_sem")
+    if sources in ("photo", "both") and u_photo is None:
+        raise ValueError(f"sources={sources!r} needs u_photo")
+    if sources == "sem":
+        return _as_float(u_sem)
+    if sources == "photo":
+        return _as_float(u_photo)
+    u_sem, u_photo = _as_float(u_sem), _as_float(u_photo)
+    if u_sem.shape != u_photo.shape:
+        raise ValueError(f"u_sem {tuple(u_sem.shape)} and u_photo {tuple(u_photo.shape)} differ in shape")
+    return torch.maximum(u_sem, u_photo)
+
+
+def prior_weight(
+    u_total: Tensor,
+    tau: Union[float, Tensor],
+    schedule: str = "annealing",
+    lambda_base: float = LAMBDA_BASE,
+    eta: float = ETA,
+    eps: float = EPS,
+    threshold: float = THRESHOLD,
+) -> Tensor:
+    """Per-ray prior weight w_prior(r, tau) of a schedule (paper Eq. saua and the SAUA ablation).
+
+    With U = U_total(r) in [0, 1] and training progress tau in [0, 1]:
+
+    * ``uniform``:             w = 1                                   (constant, NeuRIS style)
+    * ``static-threshold``:    w = 1[U < threshold]  in {0, 1}         (hard mask, MonoSDF style)
+    * ``inverse-uncertainty``: w = 1 - U                               (static soft weight, no time decay)
+    * ``annealing``:           w = lambda_base * exp(-eta * tau / (1 - U + eps))   (Eq. saua, the paper's)
+
+    Regimes of the annealing (paper): U -> 0 gives w ~ lambda_base exp(-eta tau), a slow decay
+    that keeps reliable regions regularised; U -> 1 gives w ~ lambda_base exp(-eta tau / eps),
+    which vanishes early in training (releases unreliable priors). At tau = 0 every pixel has
+    w = lambda_base.
+
+    Args:
+        u_total: (...) fused uncertainty in [0, 1].
+        tau: training progress in [0, 1] (float, or a tensor broadcastable to ``u_total``).
+        schedule: one of :data:`SCHEDULES`.
+        lambda_base, eta, eps: Eq. saua's constants (paper: 0.1, 4.0, 1e-3).
+        threshold: the static-threshold cut-off.
+    Returns:
+        (...) float tensor shaped like ``u_total``.
+
+    Example (annealing, defaults, tau = 0.5): U = 0 -> 0.1 e^(-2/1.001) = 0.01356;
+    U = 0.5 -> 0.1 e^(-2/0.501) = 0.001846; U = 1 -> 0.1 e^(-2000) = 0.
+    Example (the others): U = [0.2, 0.7] -> uniform [1, 1], static-threshold [1, 0],
+    inverse-uncertainty [0.8, 0.3].
+    """
+    if schedule not in SCHEDULES:
+        raise ValueError(f"schedule must be one of {SCHEDULES}, got {schedule!r}")
+    u = _as_float(u_total)
+    if isinstance(tau, Tensor):
+        tau_t = tau.to(device=u.device, dtype=u.dtype)
+        bad_tau = bool(((tau_t < 0) | (tau_t > 1)).any())
+    else:
+        tau_t = float(tau)
+        bad_tau = not 0.0 <= tau_t <= 1.0
+    if bad_tau:
+        raise ValueError(f"tau (training progress) must lie in [0, 1], got {tau}")
+    if schedule == "uniform":
+        return torch.ones_like(u)
+    if schedule == "static-threshold":
+        return (u < threshold).to(u.dtype)
+    if schedule == "inverse-uncertainty":
+        return 1.0 - u
+    return lambda_base * torch.exp(-eta * tau_t / (1.0 - u + eps))
+
+
+def _as_float(x) -> Tensor:
+    x = torch.as_tensor(x)
+    return x if x.is_floating_point() else x.float()
