@@ -6,12 +6,12 @@ import numpy as np
 import pytest
 import torch
 
-from nerfstudio.cameras.rays import Frustums, RaySamples
 from nerfstudio.field_components.spatial_distortions import SceneContraction
 from nerfstudio.fields.sdf_field import SDFField
 
 from casa_plugin.core.neus import neus_alpha
 from casa_plugin.ns.field import CasaSDFField, CasaSDFFieldConfig
+from tests_helpers import ray_samples
 
 AABB = torch.tensor([[-1.0, -1.0, -1.0], [1.0, 1.0, 1.0]])
 
@@ -21,19 +21,6 @@ def make_field(**overrides) -> CasaSDFField:
     return CasaSDFFieldConfig(**overrides).setup(
         aabb=AABB, num_images=4, spatial_distortion=SceneContraction(order=float("inf"))
     )
-
-
-def ray_samples(num_rays=6, num_samples=16, seed=1) -> RaySamples:
-    g = torch.Generator().manual_seed(seed)
-    origins = (torch.rand(num_rays, 1, 3, generator=g) - 0.5).expand(num_rays, num_samples, 3)
-    dirs = torch.nn.functional.normalize(torch.randn(num_rays, 1, 3, generator=g), dim=-1).expand(-1, num_samples, -1)
-    t = torch.linspace(0.05, 1.5, num_samples + 1)
-    starts = t[:-1].expand(num_rays, -1)[..., None]
-    ends = t[1:].expand(num_rays, -1)[..., None]
-    frustums = Frustums(origins=origins.contiguous(), directions=dirs.contiguous(), starts=starts.contiguous(),
-                        ends=ends.contiguous(), pixel_area=torch.ones(num_rays, num_samples, 1))
-    cams = torch.zeros(num_rays, num_samples, 1, dtype=torch.long)
-    return RaySamples(frustums=frustums, camera_indices=cams, deltas=(ends - starts).contiguous())
 
 
 def test_paper_architecture_layout():

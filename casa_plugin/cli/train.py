@@ -14,7 +14,7 @@ import argparse
 from pathlib import Path
 from typing import List, Optional
 
-METHODS = ("casa-monosdf",)
+METHODS = ("casa-monosdf", "casa-sdf")
 
 
 def add_parser(subparsers) -> None:

@@ -80,6 +80,8 @@ def load_run(config_path: Path, device: Optional[str] = None) -> LoadedRun:
     pipeline = config.pipeline.setup(device=device, test_mode="inference")
     pipeline.eval()
     state = _load_checkpoint(ckpts[-1], device)
+    if hasattr(pipeline.model, "set_total_steps"):  # tau = step / max_num_iterations (CALADT's gate)
+        pipeline.model.set_total_steps(config.max_num_iterations)
     pipeline.load_pipeline(state["pipeline"], state["step"])
     return LoadedRun(config=config, pipeline=pipeline, step=int(state["step"]), checkpoint=ckpts[-1],
                      max_num_iterations=int(config.max_num_iterations))

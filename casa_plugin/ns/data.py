@@ -177,6 +177,8 @@ class CasaDataParser(DataParser):
                 "image_indices": indices,
                 "pairs": read_pairs(data_dir, meta),
                 "depth_scale_to_field": scale,
+                # R of CALADT: the scene's bounding-sphere radius in the field frame
+                "scene_radius": float(meta["scene_box"]["radius"]) * scale if "radius" in meta["scene_box"] else None,
             },
         )
 

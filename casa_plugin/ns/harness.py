@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import functools
 from dataclasses import dataclass
+from types import SimpleNamespace
 from typing import Dict, Optional
 
 import torch
@@ -24,19 +25,32 @@ class StepResult:
     loss_dict: Dict[str, float]
 
 
+def seed_everything(seed: int) -> None:
+    """Seed every RNG a training step draws from: torch (pixel and NeuS samplers), python's
+    ``random`` (nerfstudio's image cache order) and numpy."""
+    import random
+
+    import numpy as np
+
+    random.seed(seed)
+    np.random.seed(seed)
+    torch.manual_seed(seed)
+
+
 class Harness:
     """``Harness(config, device).step(step)`` = one nerfstudio training iteration."""
 
     def __init__(self, config, device: str = "cpu", seed: Optional[int] = None) -> None:
         if seed is not None:
-            torch.manual_seed(seed)
+            seed_everything(seed)
         self.config = config
         self.device = device
         self.pipeline = config.pipeline.setup(device=device, test_mode="val")
         self.pipeline.train()
         self.optimizers = Optimizers(config.optimizers.copy(), self.pipeline.get_param_groups())
+        # the callbacks read only trainer.config (e.g. max_num_iterations for CALADT's tau)
         attrs = TrainingCallbackAttributes(optimizers=self.optimizers, grad_scaler=None, pipeline=self.pipeline,
-                                           trainer=None)
+                                           trainer=SimpleNamespace(config=config))
         self.callbacks = self.pipeline.get_training_callbacks(attrs)
 
     def step(self, step: int) -> StepResult:

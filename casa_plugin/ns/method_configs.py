@@ -11,6 +11,8 @@ nerfstudio loads every plugin's entry points on every ``ns-train`` call.
 
 from __future__ import annotations
 
+from typing import Optional
+
 import torch
 
 from nerfstudio.configs.base_config import MachineConfig, ViewerConfig
@@ -21,6 +23,7 @@ from nerfstudio.plugins.types import MethodSpecification
 
 from casa_plugin.ns.data import CasaDataParserConfig
 from casa_plugin.ns.datamanager import CasaDataManagerConfig
+from casa_plugin.ns.casa_sdf import CasaSDFModelConfig
 from casa_plugin.ns.model import CasaMonoSDFModelConfig
 from casa_plugin.ns.schedulers import WarmupCosineSchedulerConfig
 
@@ -33,8 +36,8 @@ def default_device() -> str:
     return "cuda" if torch.cuda.is_available() else "cpu"
 
 
-def monosdf_trainer_config(method_name: str = "casa-monosdf") -> TrainerConfig:
-    """The baseline's full TrainerConfig with the paper recipe."""
+def monosdf_trainer_config(method_name: str = "casa-monosdf", model: Optional[CasaMonoSDFModelConfig] = None) -> TrainerConfig:
+    """The full TrainerConfig with the paper recipe (the baseline's model unless ``model`` is given)."""
     return TrainerConfig(
         method_name=method_name,
         steps_per_eval_image=5000,
@@ -50,7 +53,7 @@ def monosdf_trainer_config(method_name: str = "casa-monosdf") -> TrainerConfig:
                 train_num_rays_per_batch=1024,
                 eval_num_rays_per_batch=1024,
             ),
-            model=CasaMonoSDFModelConfig(eval_num_rays_per_chunk=1024),
+            model=model if model is not None else CasaMonoSDFModelConfig(eval_num_rays_per_chunk=1024),
         ),
         optimizers={
             "fields": {
@@ -65,8 +68,13 @@ def monosdf_trainer_config(method_name: str = "casa-monosdf") -> TrainerConfig:
     )
 
 
+def casa_sdf_trainer_config(method_name: str = "casa-sdf") -> TrainerConfig:
+    """casa-sdf: the same recipe as the baseline, with the CASA-SDF model (CALADT + SAUA)."""
+    return monosdf_trainer_config(method_name, model=CasaSDFModelConfig(eval_num_rays_per_chunk=1024))
+
+
 #: method name -> factory of its default TrainerConfig (one place; the entry points use it too)
-METHOD_FACTORIES = {"casa-monosdf": monosdf_trainer_config}
+METHOD_FACTORIES = {"casa-monosdf": monosdf_trainer_config, "casa-sdf": casa_sdf_trainer_config}
 
 
 def method_trainer_config(name: str) -> TrainerConfig:
@@ -77,4 +85,9 @@ def method_trainer_config(name: str) -> TrainerConfig:
 casa_monosdf = MethodSpecification(
     config=monosdf_trainer_config(),
     description="CASA-SDF baseline: NeuS + monocular depth/normal priors (MonoSDF recipe), pure PyTorch.",
+)
+
+casa_sdf = MethodSpecification(
+    config=casa_sdf_trainer_config(),
+    description="CASA-SDF: the baseline + CALADT (curvature-aware NeuS sharpness) + SAUA (prior annealing).",
 )

@@ -20,6 +20,7 @@ import torch
 from torch import Tensor
 
 from nerfstudio.models.neus import NeuSModel, NeuSModelConfig
+from nerfstudio.utils import colormaps
 from nerfstudio.utils.rich_utils import CONSOLE
 
 from casa_plugin.core import priors
@@ -130,6 +131,27 @@ class CasaMonoSDFModel(NeuSModel):
             groups.pop("field_background")  # the host's frozen placeholder; nothing to optimise
         return groups
 
+    # ------------------------------------------------------------------ rendering
+
+    def sample_and_forward_field(self, ray_bundle):
+        result = super().sample_and_forward_field(ray_bundle)
+        # expected NeuS sharpness along each ray (a diagnostic; no gradient): per-sample s when
+        # the field provides it (CALADT), else the global inv_s
+        weights = result["weights"].detach()
+        per_sample = result["field_outputs"].get("sharpness")
+        if per_sample is None:
+            inv_s = self.field.deviation_network.get_variance().detach()
+            self._rendered_sharpness = torch.ones_like(weights[..., 0, :]) * inv_s
+        else:
+            self._rendered_sharpness = (weights * per_sample).sum(dim=-2) / weights.sum(dim=-2).clamp_min(1e-6)
+        return result
+
+    def get_outputs(self, ray_bundle) -> Dict[str, Tensor]:
+        outputs = super().get_outputs(ray_bundle)
+        outputs["sharpness"] = self._rendered_sharpness  # (R, 1); shown by the viewer
+        self._rendered_sharpness = None
+        return outputs
+
     # ------------------------------------------------------------------ losses
 
     def prior_weights(self, outputs: Dict[str, Tensor], batch: Dict[str, Tensor]) -> Optional[Tensor]:
@@ -178,4 +200,8 @@ class CasaMonoSDFModel(NeuSModel):
         metrics, images = super().get_image_metrics_and_images(outputs, batch)
         if not self.lpips.available:
             metrics.pop("lpips", None)  # unavailable is absent, never NaN
+        # sharpness modulation Psi = s / inv_s - 1 in [0, 1] for lambda_H = 1 (0 = the global sharpness)
+        inv_s = self.field.deviation_network.get_variance().detach()
+        psi = (outputs["sharpness"] / inv_s - 1.0).clamp(0.0, 1.0)
+        images["sharpness"] = colormaps.apply_colormap(psi, colormaps.ColormapOptions(normalize=False))
         return metrics, images

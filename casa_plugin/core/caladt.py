@@ -1,0 +1,138 @@
+"""CALADT: Curvature-Aware Locally Adaptive Density Transformation (paper Sec. 3.3).
+
+Pure functions on tensors (no nerfstudio):
+
+* :func:`progress_gate`       g(tau), the piecewise-linear ramp between tau_0 and tau_1;
+* :func:`tangent_basis`       the orthonormal tangent vectors t_1, t_2 of a normal n;
+* :func:`curvature_proxy`     |H_est(x)| = 1/(2 delta) sum_i || n(x) - n(x + delta t_i) ||;
+* :func:`xi_from_curvature`   xi(x) = tanh(|H_est(x)| R);
+* :func:`sharpness_modulation` Psi_H = 1 + g(tau) lambda_H xi^alpha_H   (Eq. adaptive_s: s = s_base Psi_H).
+"""
+
+from __future__ import annotations
+
+from typing import Callable, Tuple
+
+import torch
+from torch import Tensor
+
+
+def progress_gate(tau: float, tau_0: float = 0.3, tau_1: float = 0.6) -> float:
+    """g(tau): 0 for tau <= tau_0, linear up to 1 at tau_1, 1 afterwards (paper: tau_0 = 0.3, tau_1 = 0.6).
+
+    Example: g(0.45) = (0.45 - 0.3) / (0.6 - 0.3) = 0.5.
+    """
+    if tau_1 <= tau_0:
+        raise ValueError(f"the gate needs tau_0 < tau_1, got tau_0={tau_0}, tau_1={tau_1}")
+    if tau <= tau_0:
+        return 0.0
+    if tau >= tau_1:
+        return 1.0
+    return (tau - tau_0) / (tau_1 - tau_0)
+
+
+def tangent_basis(normals: Tensor) -> Tuple[Tensor, Tensor]:
+    """Orthonormal tangent vectors (t_1, t_2) of unit normals (N,3).
+
+    Choice (deterministic, no randomness): t_1 = normalise(n x a) with the helper axis
+    a = e_z, or a = e_x where |n_z| > 0.9 (n nearly parallel to e_z); t_2 = n x t_1.
+    For a surface whose normal is horizontal (walls, vertical cylinders, legs) t_1 is
+    horizontal and t_2 vertical, i.e. along a vertical cylinder's axis. The proxy depends
+    on this choice where the two principal curvatures differ (see :func:`curvature_proxy`).
+    """
+    ez = torch.zeros_like(normals)
+    ez[..., 2] = 1.0
+    ex = torch.zeros_like(normals)
+    ex[..., 0] = 1.0
+    helper = torch.where(normals[..., 2:3].abs() > 0.9, ex, ez)
+    t1 = torch.nn.functional.normalize(torch.cross(normals, helper, dim=-1), dim=-1)
+    t2 = torch.cross(normals, t1, dim=-1)
+    return t1, t2
+
+
+def curvature_proxy(points: Tensor, normals: Tensor, normal_fn: Callable[[Tensor], Tensor], delta: float) -> Tensor:
+    """|H_est(x)| = 1/(2 delta) * sum_{i=1,2} || n(x) - n(x + delta t_i) ||_2   (paper Eq. H_est).
+
+    Args:
+        points: (N,3) query points x.
+        normals: (N,3) unit normals n(x).
+        normal_fn: maps (M,3) points to (M,3) unit normals (the field's normalised SDF
+            gradient); called once on the 2N neighbour points (batched).
+        delta: finite-difference step (paper: 0.01 R).
+    Returns:
+        (N,) curvature proxy, >= 0.
+
+    On a sphere of radius r (delta << r) each tangent step changes the normal by
+    delta / r, so |H_est| = 1/r = the mean curvature magnitude. On a cylinder of radius r
+    with t_2 along its axis, only the step around it changes the normal: |H_est| = 1/(2r)
+    (= |H|); for a basis at angle phi to the axis it is (|cos phi| + |sin phi|)/(2r),
+    up to 1/(sqrt(2) r). A plane gives 0.
+    """
+    t1, t2 = tangent_basis(normals)
+    neighbours = torch.cat([points + delta * t1, points + delta * t2], dim=0)
+    n_nb = normal_fn(neighbours)
+    n1, n2 = n_nb[: points.shape[0]], n_nb[points.shape[0]:]
+    return ((normals - n1).norm(dim=-1) + (normals - n2).norm(dim=-1)) / (2.0 * delta)
+
+
+def xi_from_curvature(h_est: Tensor, radius: float) -> Tensor:
+    """xi(x) = tanh(|H_est(x)| R) in [0, 1) (R: radius of the scene's bounding sphere)."""
+    return torch.tanh(h_est * radius)
+
+
+def sharpness_modulation(xi: Tensor, gate: float, lambda_h: float = 1.0, alpha_h: float = 2.0) -> Tensor:
+    """Psi_H(x, tau) = 1 + g(tau) lambda_H xi(x)^alpha_H   (so s(x, tau) = s_base Psi_H).
+
+    Example: xi = 0.5, g = 1, lambda_H = 1, alpha_H = 2 -> Psi_H = 1.25.
+    """
+    return 1.0 + gate * lambda_h * xi.clamp_min(0.0) ** alpha_h
+
+
+def caladt_modulation(
+    points: Tensor,
+    sdf: Tensor,
+    normals: Tensor,
+    normal_fn: Callable[[Tensor], Tensor],
+    *,
+    band: float,
+    delta: float,
+    radius: float,
+    gate: float,
+    lambda_h: float = 1.0,
+    alpha_h: float = 2.0,
+    signal: str = "curvature",
+    xi_signal: Tensor = None,
+) -> Tuple[Tensor, Tensor]:
+    """Psi_H and xi for a batch of samples, evaluated only near the surface.
+
+    xi(x) is computed only where |f(x)| < band (the paper: 5 cm, converted to field units by
+    the caller) and is 0 elsewhere, so Psi_H = 1 far from the surface. Everything here is a
+    constant for autograd (the caller runs it under ``torch.no_grad`` and ``normal_fn``
+    returns detached normals): CALADT's stop-gradient on the modulation.
+
+    Args:
+        points: (N,3) sample positions; sdf: (N,) or (N,1) SDF values; normals: (N,3) unit normals.
+        normal_fn: (M,3) -> (M,3) unit normals, used for the 2 neighbours of each near sample.
+        band, delta, radius: near-surface band, finite-difference step (0.01 R), R.
+        gate, lambda_h, alpha_h: g(tau), lambda_H, alpha_H.
+        signal: "curvature" (xi from |H_est|), "angmf" (xi = the given ``xi_signal`` (N,), e.g.
+            the ray pixel's U_sem), or "fixed" (xi = 0: Psi_H = 1).
+    Returns:
+        psi (N,), xi (N,).
+    """
+    sdf = sdf.reshape(-1)
+    xi = torch.zeros_like(sdf)
+    if signal == "fixed" or gate == 0.0 or lambda_h == 0.0:
+        return torch.ones_like(sdf), xi
+    near = sdf.abs() < band
+    if signal == "curvature":
+        if bool(near.any()):
+            h_est = curvature_proxy(points[near], normals[near], normal_fn, delta)
+            xi[near] = xi_from_curvature(h_est, radius)
+    elif signal == "angmf":
+        if xi_signal is None:
+            raise ValueError("signal 'angmf' needs xi_signal (the per-ray U_sem from the SAUA caches)")
+        xi = torch.where(near, xi_signal.reshape(-1).to(sdf.dtype), xi)
+    else:
+        raise ValueError(f"unknown CALADT signal '{signal}' (expected fixed, angmf or curvature)")
+    return sharpness_modulation(xi, gate, lambda_h, alpha_h), xi

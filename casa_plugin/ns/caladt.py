@@ -1,0 +1,143 @@
+"""CALADT as a drop-in field head: the host NeuS density with a per-sample sharpness s(x, tau).
+
+``CaladtSDFField`` subclasses the plugin's ``CasaSDFField`` (itself nerfstudio's ``SDFField``)
+and overrides only ``get_alpha``:
+
+    s(x, tau) = s_base * Psi_H(x, tau),  Psi_H = 1 + g(tau) lambda_H xi(x)^alpha_H      (Eq. adaptive_s)
+
+with s_base the host's learned ``inv_s`` (its gradient unchanged) and Psi_H a constant for
+autograd (no gradient through xi, the neighbour normals or the positions), substituted into
+the host's NeuS alpha formula (``casa_plugin.core.neus.neus_alpha``, bit-identical to
+``SDFField.get_alpha``). While Psi_H = 1 everywhere (lambda_H = 0, g(tau) = 0, or the
+``fixed`` signal) the host's own ``get_alpha`` runs, so the baseline is recovered exactly.
+No parameter or buffer is added: checkpoints load strictly between casa-monosdf and casa-sdf.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Literal, Optional, Type
+
+import torch
+from torch import Tensor
+
+from nerfstudio.cameras.rays import RaySamples
+
+from casa_plugin.core.caladt import caladt_modulation, progress_gate
+from casa_plugin.core.neus import neus_alpha
+from casa_plugin.ns.field import CasaSDFField, CasaSDFFieldConfig
+
+#: key of the per-sample sharpness s in the field outputs (and of the rendered map in the model outputs)
+SHARPNESS = "sharpness"
+
+
+@dataclass
+class CaladtConfig:
+    """CALADT: curvature-aware locally adaptive NeuS sharpness (paper defaults)."""
+
+    lambda_h: float = 1.0
+    """lambda_H, strength of the modulation (0 recovers the baseline exactly)."""
+    alpha_h: float = 2.0
+    """alpha_H, exponent on xi."""
+    tau_0: float = 0.3
+    """Progress (step / max steps) where the gate g(tau) starts to open."""
+    tau_1: float = 0.6
+    """Progress where the gate is fully open."""
+    signal: Literal["curvature", "angmf", "fixed"] = "curvature"
+    """Modulation signal xi: 'curvature' = tanh(|H_est| R) (paper); 'angmf' = the ray pixel's U_sem
+    (needs the SAUA caches: casa precompute + the uncertainty datamanager); 'fixed' = 0 (global s)."""
+    band_m: float = 0.05
+    """xi is evaluated only where |f(x)| < band_m metres (converted with the dataset's recorded scale); 0 elsewhere."""
+    delta_rel: float = 0.01
+    """Finite-difference step delta = delta_rel * R (paper: 0.01 R)."""
+    radius: Optional[float] = None
+    """R, radius of the scene's bounding sphere in the field frame; None = the dataset's scene_box radius
+    (meta_data.json scene_box.radius), else the half-diagonal of the scene box."""
+
+
+@dataclass
+class CaladtSDFFieldConfig(CasaSDFFieldConfig):
+    """The plugin's SDF field with a CALADT sharpness head (same parameters as CasaSDFField)."""
+
+    _target: Type = field(default_factory=lambda: CaladtSDFField)
+
+
+class CaladtSDFField(CasaSDFField):
+    """CasaSDFField whose NeuS alpha uses s(x, tau) = inv_s * Psi_H(x, tau) (see module docstring)."""
+
+    config: CaladtSDFFieldConfig
+
+    def __init__(self, *args, **kwargs) -> None:
+        super().__init__(*args, **kwargs)
+        # plain attributes, not buffers: no persistent state beyond the host field's
+        self.caladt = CaladtConfig()
+        self.caladt_radius = 1.0
+        self.caladt_band = 0.05
+        self.progress = 0.0
+        self._per_sample_sharpness: Optional[Tensor] = None
+
+    def configure_caladt(self, config: CaladtConfig, radius: float, band: float) -> None:
+        """Set the CALADT knobs; ``radius`` R and ``band`` are in field units."""
+        self.caladt = config
+        self.caladt_radius = float(radius)
+        self.caladt_band = float(band)
+
+    def set_progress(self, tau: float) -> None:
+        """Training progress tau = step / max steps, clipped to [0, 1]."""
+        self.progress = min(max(float(tau), 0.0), 1.0)
+
+    @property
+    def gate(self) -> float:
+        return progress_gate(self.progress, self.caladt.tau_0, self.caladt.tau_1)
+
+    @property
+    def modulation_active(self) -> bool:
+        """False while Psi_H = 1 everywhere: then the host's get_alpha runs unchanged."""
+        return self.caladt.signal != "fixed" and self.caladt.lambda_h != 0.0 and self.gate > 0.0
+
+    def normals_no_graph(self, points: Tensor) -> Tensor:
+        """Unit SDF normals at ``points`` (M,3): first-order autograd, no graph kept, detached."""
+        with torch.enable_grad():
+            x = points.detach().requires_grad_(True)
+            sdf = self.forward_geonetwork(x)[:, :1]
+            (grad,) = torch.autograd.grad(sdf.sum(), x, create_graph=False)
+        return torch.nn.functional.normalize(grad.detach(), dim=-1)
+
+    def modulation(self, ray_samples: RaySamples, sdf: Tensor, gradients: Tensor) -> Tensor:
+        """Psi_H per sample, shape like ``sdf`` (..., 1); a constant for autograd."""
+        cfg = self.caladt
+        with torch.no_grad():
+            points = ray_samples.frustums.get_start_positions().reshape(-1, 3)
+            normals = torch.nn.functional.normalize(gradients.detach().reshape(-1, 3), dim=-1)
+            xi_signal = None
+            if cfg.signal == "angmf":
+                metadata = ray_samples.metadata or {}
+                if "u_sem" not in metadata:
+                    raise RuntimeError(
+                        "CALADT signal 'angmf' needs the per-ray U_sem of the SAUA caches: run "
+                        "`casa precompute --data DATA` and train with the uncertainty datamanager (casa-sdf)"
+                    )
+                xi_signal = metadata["u_sem"].reshape(-1)
+            psi, _ = caladt_modulation(
+                points, sdf.detach(), normals, self.normals_no_graph,
+                band=self.caladt_band, delta=cfg.delta_rel * self.caladt_radius, radius=self.caladt_radius,
+                gate=self.gate, lambda_h=cfg.lambda_h, alpha_h=cfg.alpha_h, signal=cfg.signal, xi_signal=xi_signal,
+            )
+        return psi.reshape(sdf.shape)
+
+    def get_alpha(self, ray_samples: RaySamples, sdf: Optional[Tensor] = None, gradients: Optional[Tensor] = None):
+        if not self.modulation_active or sdf is None or gradients is None:
+            return super().get_alpha(ray_samples, sdf, gradients)
+        inv_s = self.deviation_network.get_variance()  # s_base, learned, gradient as in the host
+        sharpness = inv_s * self.modulation(ray_samples, sdf, gradients)
+        self._per_sample_sharpness = sharpness
+        true_cos = (ray_samples.frustums.directions * gradients).sum(-1, keepdim=True)
+        return neus_alpha(sdf, true_cos, ray_samples.deltas, sharpness, self._cos_anneal_ratio)
+
+    def get_outputs(self, ray_samples: RaySamples, density_embedding=None, return_alphas: bool = False):
+        self._per_sample_sharpness = None
+        outputs = super().get_outputs(ray_samples, density_embedding=density_embedding, return_alphas=return_alphas)
+        if self._per_sample_sharpness is not None:
+            outputs[SHARPNESS] = self._per_sample_sharpness.detach()
+        self._per_sample_sharpness = None
+        return outputs

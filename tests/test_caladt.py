@@ -1,0 +1,185 @@
+"""CALADT: the curvature proxy on analytic SDFs, xi, the band, the gate, the stop-gradient,
+exact recovery of the baseline, and checkpoints that load strictly both ways."""
+
+from __future__ import annotations
+
+import math
+
+import pytest
+import torch
+
+from casa_plugin.core.caladt import (
+    caladt_modulation,
+    curvature_proxy,
+    progress_gate,
+    sharpness_modulation,
+    tangent_basis,
+    xi_from_curvature,
+)
+from casa_plugin.core.neus import neus_alpha
+
+# ----------------------------------------------------------------------------- analytic SDFs
+
+
+def sphere(center, r):
+    center = torch.tensor(center)
+    return lambda x: (x - center).norm(dim=-1) - r, lambda x: torch.nn.functional.normalize(x - center, dim=-1)
+
+
+def z_cylinder(r):
+    def normal(x):
+        n = x.clone()
+        n[:, 2] = 0
+        return torch.nn.functional.normalize(n, dim=-1)
+
+    return lambda x: x[:, :2].norm(dim=-1) - r, normal
+
+
+def random_directions(n, seed=0, horizontal=False):
+    d = torch.randn(n, 3, generator=torch.Generator().manual_seed(seed), dtype=torch.float64)
+    if horizontal:
+        d[:, 2] = 0
+    return torch.nn.functional.normalize(d, dim=-1)
+
+
+@pytest.mark.parametrize("r", [0.05, 0.2, 1.0])
+def test_sphere_curvature_is_one_over_r(r):
+    _, normal = sphere([0.1, -0.2, 0.3], r)
+    dirs = random_directions(500)
+    points = torch.tensor([0.1, -0.2, 0.3], dtype=torch.float64) + r * dirs
+    h = curvature_proxy(points, normal(points), normal, delta=0.01 * r)
+    assert torch.allclose(h, torch.full_like(h, 1.0 / r), rtol=0.05)
+
+
+@pytest.mark.parametrize("r", [0.01, 0.1, 0.5])
+def test_vertical_cylinder_curvature_is_one_over_2r(r):
+    """t_2 is along the axis of a vertical cylinder (see tangent_basis): |H_est| = 1/(2r) = |H|."""
+    _, normal = z_cylinder(r)
+    dirs = random_directions(500, horizontal=True)
+    points = r * dirs + torch.tensor([0.0, 0.0, 0.7], dtype=torch.float64)
+    h = curvature_proxy(points, normal(points), normal, delta=0.01 * r)
+    assert torch.allclose(h, torch.full_like(h, 1.0 / (2 * r)), rtol=0.05)
+
+
+def test_plane_gives_zero():
+    normal = lambda x: torch.tensor([0.0, 0.6, 0.8], dtype=torch.float64).expand_as(x)  # noqa: E731
+    points = torch.randn(100, 3, dtype=torch.float64)
+    h = curvature_proxy(points, normal(points), normal, delta=0.01)
+    assert h.abs().max() < 1e-12
+    assert xi_from_curvature(h, 1.0).abs().max() < 1e-12
+
+
+def test_tangent_basis_is_orthonormal():
+    n = random_directions(300, seed=4)
+    n[:5] = torch.tensor([0.0, 0.0, 1.0], dtype=torch.float64)  # the helper-axis switch
+    t1, t2 = tangent_basis(n)
+    for a, b in [(t1, t2), (t1, n), (t2, n)]:
+        assert (a * b).sum(-1).abs().max() < 1e-9
+    assert torch.allclose(t1.norm(dim=-1), torch.ones(300, dtype=torch.float64))
+    assert torch.allclose(t2.norm(dim=-1), torch.ones(300, dtype=torch.float64))
+
+
+def test_xi_and_psi_hand_values():
+    assert xi_from_curvature(torch.tensor([2.0]), 0.5).item() == pytest.approx(math.tanh(1.0))
+    psi = sharpness_modulation(torch.tensor([0.0, 0.5, 1.0]), gate=1.0, lambda_h=1.0, alpha_h=2.0)
+    assert psi.tolist() == pytest.approx([1.0, 1.25, 2.0])
+    assert sharpness_modulation(torch.tensor([0.5]), gate=0.5, lambda_h=2.0, alpha_h=1.0).item() == pytest.approx(1.5)
+
+
+def test_progress_gate():
+    assert [progress_gate(t) for t in (0.0, 0.3, 0.45, 0.6, 0.9)] == pytest.approx([0, 0, 0.5, 1, 1])
+    with pytest.raises(ValueError):
+        progress_gate(0.5, 0.6, 0.6)
+
+
+def test_near_surface_band():
+    sdf_fn, normal = sphere([0.0, 0.0, 0.0], 0.1)
+    points = torch.tensor([[0.1, 0, 0], [0.13, 0, 0], [0.5, 0, 0]], dtype=torch.float64)
+    psi, xi = caladt_modulation(points, sdf_fn(points), normal(points), normal, band=0.05, delta=0.001, radius=1.0,
+                                gate=1.0)
+    assert xi[0] == pytest.approx(math.tanh(10.0), rel=0.02)  # on the surface: |H| = 1/r = 10, R = 1
+    assert xi[1] > 0  # |f| = 0.03 < band
+    assert xi[2] == 0 and psi[2] == 1  # |f| = 0.4: outside the band
+    psi0, _ = caladt_modulation(points, sdf_fn(points), normal(points), normal, band=0.05, delta=0.001, radius=1.0,
+                                gate=0.0)
+    assert torch.equal(psi0, torch.ones(3, dtype=torch.float64))
+    with pytest.raises(ValueError, match="xi_signal"):
+        caladt_modulation(points, sdf_fn(points), normal(points), normal, band=1.0, delta=0.001, radius=1.0,
+                          gate=1.0, signal="angmf")
+
+
+# ----------------------------------------------------------------------------- the field head
+
+
+def small_caladt_field():
+    from nerfstudio.field_components.spatial_distortions import SceneContraction
+
+    from casa_plugin.ns.caladt import CaladtConfig, CaladtSDFFieldConfig
+
+    torch.manual_seed(0)
+    field = CaladtSDFFieldConfig(num_layers=2, hidden_dim=64, geo_feat_dim=15, num_layers_color=2,
+                                 hidden_dim_color=32).setup(
+        aabb=torch.tensor([[-1.0] * 3, [1.0] * 3]), num_images=2, spatial_distortion=SceneContraction(order=float("inf")))
+    field.configure_caladt(CaladtConfig(), radius=1.0, band=10.0)  # every sample is "near" here
+    return field
+
+
+def test_stop_gradient_matches_a_detached_constant_sharpness():
+    from tests_helpers import ray_samples
+
+    from nerfstudio.field_components.field_heads import FieldHeadNames
+
+    field = small_caladt_field()
+    field.set_progress(1.0)
+    assert field.modulation_active
+    samples = ray_samples()
+
+    out = field(samples, return_alphas=True)
+    alpha = out[FieldHeadNames.ALPHA]
+    psi = out["sharpness"] / field.deviation_network.get_variance().detach()
+    assert (psi > 1.0 + 1e-4).any() and (psi >= 1.0).all()
+    field.zero_grad()
+    (alpha * torch.linspace(0, 1, alpha.numel()).reshape(alpha.shape)).sum().backward()
+    grads = {k: p.grad.clone() for k, p in field.named_parameters() if p.grad is not None}
+    assert grads["deviation_network.variance"].abs() > 0  # s_base keeps its gradient
+
+    # reference: the same forward with s = inv_s * (a detached constant equal to Psi_H)
+    field.zero_grad()
+    out2 = field.get_outputs(samples, return_alphas=False)
+    sdf, grad = out2[FieldHeadNames.SDF], out2[FieldHeadNames.GRADIENT]
+    cos = (samples.frustums.directions * grad).sum(-1, keepdim=True)
+    const = psi.detach().clone()
+    alpha_ref = neus_alpha(sdf, cos, samples.deltas, field.deviation_network.get_variance() * const,
+                           field._cos_anneal_ratio)
+    assert torch.equal(alpha_ref, alpha.detach())
+    (alpha_ref * torch.linspace(0, 1, alpha.numel()).reshape(alpha.shape)).sum().backward()
+    for name, p in field.named_parameters():
+        if name in grads:
+            assert torch.equal(p.grad, grads[name]), name
+
+
+def test_inactive_head_is_the_host_alpha():
+    from tests_helpers import ray_samples
+
+    from nerfstudio.field_components.field_heads import FieldHeadNames
+    from nerfstudio.fields.sdf_field import SDFField
+
+    field = small_caladt_field()
+    samples = ray_samples()
+    for tau in (0.0, 0.3):  # gate closed
+        field.set_progress(tau)
+        assert not field.modulation_active
+        out = field(samples, return_alphas=True)
+        host = SDFField.get_alpha(field, samples, out[FieldHeadNames.SDF], out[FieldHeadNames.GRADIENT])
+        assert torch.equal(out[FieldHeadNames.ALPHA], host)
+        assert "sharpness" not in out
+
+
+def test_normals_without_graph_match_autograd_normals():
+    field = small_caladt_field()
+    x = torch.rand(20, 3) - 0.5
+    n = field.normals_no_graph(x)
+    assert not n.requires_grad
+    xr = x.clone().requires_grad_(True)
+    g = torch.autograd.grad(field.forward_geonetwork(xr)[:, 0].sum(), xr)[0]
+    assert torch.allclose(n, torch.nn.functional.normalize(g, dim=-1), atol=1e-6)

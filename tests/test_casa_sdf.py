@@ -1,0 +1,80 @@
+"""casa-sdf vs casa-monosdf: exact baseline recovery (outputs, losses, gradients, bit for bit),
+strict checkpoint loading both ways, tau/gate plumbing, and that CALADT really changes things."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+
+from casa_plugin.cli.train import build_config, trainer_argv
+from casa_plugin.ns.harness import Harness, seed_everything
+
+FLAGS = ["--pipeline.datamanager.train-num-rays-per-batch", "64", "--pipeline.model.num-samples", "16",
+         "--pipeline.model.num-samples-importance", "16", "--max-num-iterations", "100"]
+
+
+def harness(method, data, tmp_path, extra=()):
+    argv = trainer_argv(method, "cpu", data, tmp_path, "x", method, FLAGS + list(extra))
+    return Harness(build_config(method, argv), seed=0)
+
+
+def one_step(h, step, seed):
+    """Forward + backward of one training step; returns outputs, loss dict and parameter gradients."""
+    from nerfstudio.engine.callbacks import TrainingCallbackLocation
+
+    for cb in h.callbacks:
+        cb.run_callback_at_location(step, location=TrainingCallbackLocation.BEFORE_TRAIN_ITERATION)
+    seed_everything(seed)
+    h.optimizers.zero_grad_all()
+    outputs, losses, _ = h.pipeline.get_train_loss_dict(step=step)
+    sum(losses.values()).backward()
+    grads = {k: p.grad.clone() for k, p in h.pipeline.model.named_parameters() if p.grad is not None}
+    return outputs, {k: v.detach() for k, v in losses.items()}, grads
+
+
+def assert_identical(a, b):
+    outs_a, loss_a, grad_a = a
+    outs_b, loss_b, grad_b = b
+    assert loss_a.keys() == loss_b.keys()
+    for k in loss_a:
+        assert torch.equal(loss_a[k], loss_b[k]), k
+    assert grad_a.keys() == grad_b.keys() and len(grad_a) > 10
+    for k in grad_a:
+        assert torch.equal(grad_a[k], grad_b[k]), k
+    for k in ("rgb", "depth", "normal", "accumulation", "sharpness"):
+        assert torch.equal(outs_a[k], outs_b[k]), k
+
+
+@pytest.mark.parametrize("extra", [["--pipeline.model.caladt.lambda-h", "0.0"], []])
+def test_caladt_off_recovers_the_baseline_bit_for_bit(tiny_dataset, tmp_path, extra):
+    """lambda_H = 0 (any tau), or the default lambda_H = 1 while the gate is closed (tau < tau_0)."""
+    base = harness("casa-monosdf", tiny_dataset, tmp_path)
+    full = harness("casa-sdf", tiny_dataset, tmp_path, extra)
+    for step in (0, 5, 29):  # tau = step / 100 <= 0.3: gate closed
+        assert_identical(one_step(base, step, seed=step), one_step(full, step, seed=step))
+        assert full.pipeline.model.field.progress == pytest.approx(step / 100)
+
+
+def test_caladt_on_changes_alpha_but_not_the_parameter_set(tiny_dataset, tmp_path):
+    base = harness("casa-monosdf", tiny_dataset, tmp_path)
+    full = harness("casa-sdf", tiny_dataset, tmp_path, ["--pipeline.model.caladt.band-m", "10.0"])
+    a, b = one_step(base, 90, seed=1), one_step(full, 90, seed=1)  # tau = 0.9: gate open
+    assert full.pipeline.model.field.gate == 1.0
+    assert not torch.equal(a[1]["rgb_loss"], b[1]["rgb_loss"])
+    psi = b[0]["sharpness"] / full.pipeline.model.field.deviation_network.get_variance()
+    assert (psi > 1.0).any() and (psi <= 2.0 + 1e-5).all()
+
+
+def test_checkpoints_load_strictly_both_ways(tiny_dataset, tmp_path):
+    base = harness("casa-monosdf", tiny_dataset, tmp_path)
+    full = harness("casa-sdf", tiny_dataset, tmp_path)
+    base.step(0)
+    full.pipeline.model.load_state_dict(base.pipeline.model.state_dict(), strict=True)
+    base.pipeline.model.load_state_dict(full.pipeline.model.state_dict(), strict=True)
+    assert set(base.pipeline.model.state_dict()) == set(full.pipeline.model.state_dict())
+
+
+def test_angmf_signal_without_caches_is_a_clear_error(tiny_dataset, tmp_path):
+    full = harness("casa-sdf", tiny_dataset, tmp_path, ["--pipeline.model.caladt.signal", "angmf"])
+    with pytest.raises(RuntimeError, match="casa precompute"):
+        one_step(full, 95, seed=0)
