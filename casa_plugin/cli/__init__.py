@@ -18,6 +18,8 @@ SUBCOMMANDS = [
     "casa_plugin.cli.synth",
     "casa_plugin.cli.train",
     "casa_plugin.cli.extract_mesh",
+    "casa_plugin.cli.evaluate",
+    "casa_plugin.cli.regions",
     "casa_plugin.cli.demo",
 ]
 

@@ -1,0 +1,227 @@
+"""``casa eval``: a mesh against its ground truth, with the field's ScanNet or Replica protocol.
+
+    casa eval --mesh mesh.ply --gt gt_mesh.ply --data DATA --protocol scannet --output metrics.json
+    casa eval --mesh mesh.ply --gt gt_mesh.ply --data DATA --protocol replica --cull frustum \\
+              --regions thresholds.json --error-map errors/ --output metrics.json
+
+Protocols (details in ``casa_plugin/core/evaluation.py``):
+  scannet  mesh vertices, voxel-down-sampled at 0.02 m; Acc, Comp, Prec, Recall, F-score.
+  replica  GT oriented-bbox frame, prediction cropped to the GT box x1.05, 200k surface samples
+           per mesh (fixed, recorded seed); the five metrics, Chamfer-L1 and normal consistency.
+Culling (training cameras of --data): none, frustum, frustum-depth (also hidden behind the
+sensor depth of every view), refuse (render + TSDF re-fusion, MonoSDF's ScanNet protocol).
+Default: the protocol's own (scannet: refuse, replica: frustum) when --data is given, else none.
+Meshes are expected in the metric GT frame; a mesh evidently in the normalised frame is refused
+unless --mesh-frame normalized --data DIR says how to map it (worldtogt).
+Writes the JSON (--output) and a markdown table row (same name, .md), and prints the row.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import platform
+import time
+from pathlib import Path
+
+CULL_MODES = ["none", "frustum", "frustum-depth", "refuse"]
+DEFAULT_CULL = {"scannet": "refuse", "replica": "frustum"}
+
+
+def add_parser(subparsers) -> None:
+    p = subparsers.add_parser("eval", help="evaluate a mesh against the GT (ScanNet / Replica protocols)",
+                              description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--mesh", type=Path, required=True, help="predicted mesh (.ply/.obj), metric GT frame")
+    p.add_argument("--gt", type=Path, required=True, help="ground-truth mesh, metric GT frame")
+    p.add_argument("--data", type=Path, default=None, help="sdfstudio-layout dataset: training cameras and worldtogt")
+    p.add_argument("--protocol", choices=["scannet", "replica"], required=True)
+    p.add_argument("--threshold", type=float, default=0.05, help="F-score distance threshold, m (default: %(default)s)")
+    p.add_argument("--cull", choices=CULL_MODES, default=None,
+                   help="culling of the prediction (default: scannet refuse / replica frustum with --data, else none)")
+    p.add_argument("--cull-gt", action="store_true",
+                   help="apply the same culling to the GT (for GT meshes that include surfaces no camera saw)")
+    p.add_argument("--depth-tolerance", type=float, default=0.05,
+                   help="frustum-depth: metres behind the sensor depth still counted visible (default: %(default)s)")
+    p.add_argument("--tsdf-voxel", type=float, default=0.01, help="refuse: voxel, m (default: %(default)s)")
+    p.add_argument("--tsdf-trunc", type=float, default=0.03, help="refuse: truncation, m (default: %(default)s)")
+    p.add_argument("--tsdf-depth-trunc", type=float, default=5.0, help="refuse: max depth, m (default: %(default)s)")
+    p.add_argument("--render-scale", type=float, default=1.0,
+                   help="refuse: render depth at this multiple of the training resolution (default: %(default)s)")
+    p.add_argument("--downsample", type=float, default=0.02, help="scannet: vertex voxel size, m (default: %(default)s)")
+    p.add_argument("--num-samples", type=int, default=200_000, help="replica: samples per mesh (default: %(default)s)")
+    p.add_argument("--seed", type=int, default=0, help="replica: sampling seed (GT uses seed+1) (default: %(default)s)")
+    p.add_argument("--regions", type=Path, default=None, help="thresholds.json from `casa regions fit`")
+    p.add_argument("--error-map", type=Path, default=None, metavar="OUT",
+                   help="folder for error_map.ply / error_map.png (and regions.png with --regions)")
+    p.add_argument("--mesh-frame", choices=["gt", "normalized"], default="gt",
+                   help="frame of --mesh: gt (metric, default) or normalized (mapped with --data's worldtogt)")
+    p.add_argument("--name", default=None, help="method name in the markdown row (default: the mesh file stem)")
+    p.add_argument("--output", type=Path, required=True, help="metrics JSON (the .md row goes next to it)")
+    p.set_defaults(func=run)
+
+
+def _load_mesh(path: Path, role: str):
+    import numpy as np
+    import trimesh
+
+    from casa_plugin.cli import CasaError
+
+    if not path.is_file():
+        raise CasaError(f"{role} mesh {path} does not exist")
+    try:
+        geom = trimesh.load(path, process=False, force="mesh")
+    except Exception as err:  # noqa: BLE001 - any parse failure is the user's file
+        raise CasaError(f"cannot read {role} mesh {path}: {err}") from err
+    vertices = np.asarray(getattr(geom, "vertices", np.zeros((0, 3))), dtype=np.float64)
+    faces = np.asarray(getattr(geom, "faces", np.zeros((0, 3))), dtype=np.int64).reshape(-1, 3)
+    if len(vertices) == 0:
+        raise CasaError(f"{role} mesh {path} has no vertices")
+    if not np.all(np.isfinite(vertices)):
+        raise CasaError(f"{role} mesh {path} has NaN/Inf vertices")
+    return vertices, faces
+
+
+def run(args) -> int:
+    import numpy as np
+
+    from casa_plugin.cli import CasaError
+    from casa_plugin.core import culling
+    from casa_plugin.core.evaluation import (FrameError, check_mesh_frame, cull_mesh, evaluate_meshes,
+                                             markdown_row)
+
+    timings = {}
+    t0 = time.time()
+    pred_v, pred_f = _load_mesh(args.mesh, "predicted")
+    gt_v, gt_f = _load_mesh(args.gt, "GT")
+    if args.protocol == "replica" and (len(pred_f) == 0 or len(gt_f) == 0):
+        raise CasaError("the replica protocol samples surfaces: both meshes need faces")
+    if (args.regions or args.error_map) and len(gt_f) == 0:
+        raise CasaError("--regions / --error-map need a GT mesh with faces")
+    timings["load_s"] = round(time.time() - t0, 2)
+
+    views, worldtogt = None, None
+    if args.data is not None:
+        try:
+            views, worldtogt = culling.load_views(args.data)
+        except (FileNotFoundError, ValueError, KeyError) as err:
+            raise CasaError(f"--data {args.data}: {err}") from err
+    try:
+        pred_v, frame_info = check_mesh_frame(pred_v, gt_v, args.mesh_frame, worldtogt)
+    except FrameError as err:
+        raise CasaError(str(err)) from err
+
+    cull = args.cull
+    notes = []
+    if cull is None:
+        cull = DEFAULT_CULL[args.protocol] if views is not None else "none"
+        if views is None:
+            notes.append(f"no --data: no culling (the reference {args.protocol} protocol culls with "
+                         f"'{DEFAULT_CULL[args.protocol]}')")
+    if cull != "none" and views is None:
+        raise CasaError(f"--cull {cull} needs --data DIR (the training cameras)")
+    for note in notes:
+        print(f"casa eval: note: {note}")
+
+    t0 = time.time()
+    render_views = None
+    if cull == "refuse" and args.render_scale != 1.0:
+        render_views, _ = culling.load_views(args.data, scale=args.render_scale)
+    cull_kwargs = dict(depth_tolerance=args.depth_tolerance, voxel=args.tsdf_voxel, trunc=args.tsdf_trunc,
+                       depth_trunc=args.tsdf_depth_trunc, render_views=render_views)
+    try:
+        pred_v, pred_f, cull_stats = cull_mesh(pred_v, pred_f, views, cull, **cull_kwargs)
+        gt_cull_stats = None
+        if args.cull_gt and cull != "none":
+            gt_v, gt_f, gt_cull_stats = cull_mesh(gt_v, gt_f, views, cull, **cull_kwargs)
+    except ValueError as err:
+        raise CasaError(str(err)) from err
+    if cull == "refuse":
+        cull_stats["render_scale"] = args.render_scale
+    timings["cull_s"] = round(time.time() - t0, 2)
+    print(f"casa eval: culling '{cull}': {cull_stats.get('faces_after', len(pred_f))} faces kept "
+          f"(of {cull_stats.get('faces_before', len(pred_f))})")
+
+    thresholds = None
+    if args.regions is not None:
+        try:
+            fit = json.loads(args.regions.read_text())
+            thresholds = fit["thresholds"]
+        except (OSError, json.JSONDecodeError, KeyError) as err:
+            raise CasaError(f"--regions {args.regions}: not a `casa regions fit` output ({err})") from err
+
+    t0 = time.time()
+    try:
+        metrics, points, regions = evaluate_meshes(pred_v, pred_f, gt_v, gt_f, args.protocol, args.threshold,
+                                                   seed=args.seed, num_samples=args.num_samples,
+                                                   downsample=args.downsample, region_thresholds=thresholds)
+    except ValueError as err:
+        raise CasaError(str(err)) from err
+    timings["metrics_s"] = round(time.time() - t0, 2)
+
+    result = {
+        "protocol": args.protocol,
+        "metrics": metrics,
+        "parameters": {"threshold": args.threshold, "cull": cull, "cull_gt": args.cull_gt,
+                       "mesh_frame": args.mesh_frame},
+        "culling": cull_stats,
+        "frame": frame_info,
+        "inputs": {"mesh": str(args.mesh), "gt": str(args.gt), "data": str(args.data) if args.data else None},
+        "notes": notes,
+    }
+    if args.protocol == "scannet":
+        result["parameters"]["downsample_voxel"] = args.downsample
+        result["seed"] = None
+    else:
+        result["parameters"].update({"num_samples": args.num_samples, "crop_scale": 1.05,
+                                     "seed_pred": args.seed, "seed_gt": args.seed + 1})
+        result["seed"] = args.seed
+        result["notes"].append("the reference Replica script samples without a seed; casa eval samples with "
+                               f"seed {args.seed} (prediction) and {args.seed + 1} (GT)")
+    if gt_cull_stats is not None:
+        result["culling_gt"] = gt_cull_stats
+    if regions is not None:
+        result["regions"] = regions["metrics"]
+        result["region_thresholds"] = {"file": str(args.regions), **thresholds}
+
+    if args.error_map is not None:
+        from casa_plugin.core.errormap import write_error_map
+        from casa_plugin.core.metrics import nearest_distances
+
+        t0 = time.time()
+        d_vertices = nearest_distances(gt_v, points.pred)
+        result["error_map"] = write_error_map(
+            args.error_map, gt_v, gt_f, d_vertices, cap=args.threshold,
+            face_labels=None if regions is None else regions["face_labels"],
+            fractions=None if regions is None else regions["fractions"],
+            title=f"{args.mesh.name}: completeness error ({args.protocol} protocol)")
+        timings["error_map_s"] = round(time.time() - t0, 2)
+
+    result["timings"] = timings
+    result["machine"] = {"platform": platform.platform(), "processor": platform.processor() or platform.machine()}
+    name = args.name or args.mesh.stem
+    header, row = markdown_row(name, metrics)
+    args.output.parent.mkdir(parents=True, exist_ok=True)
+    args.output.write_text(json.dumps(result, indent=2, default=_json_default))
+    md = args.output.with_suffix(".md")
+    md.write_text(f"{header}\n{row}\n")
+    m = metrics
+    extra = f", Chamfer-L1 {m['chamfer_l1']:.4f}, NC {m['nc']:.4f}" if args.protocol == "replica" else ""
+    print(f"casa eval: {args.protocol} protocol, threshold {args.threshold} m{extra}")
+    if regions is not None:
+        for rname, r in regions["metrics"].items():
+            f = "n/a" if r["fscore"] is None else f"{r['fscore']:.3f}"
+            print(f"  {rname:>15}: F {f} ({100 * r['area_fraction']:.1f}% of GT area)")
+    print(header)
+    print(row)
+    print(f"casa eval: wrote {args.output} and {md}")
+    return 0
+
+
+def _json_default(obj):
+    import numpy as np
+
+    if isinstance(obj, np.generic):
+        return obj.item()
+    if isinstance(obj, np.ndarray):
+        return obj.tolist()
+    raise TypeError(f"not JSON serialisable: {type(obj)}")

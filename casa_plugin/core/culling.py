@@ -1,0 +1,182 @@
+"""Culling a predicted mesh to what the training cameras saw (the evaluation protocols' rules).
+
+Three rules, all with the training views of the sdfstudio dataset moved into the metric GT
+frame (``load_views``):
+
+* ``frustum`` (Replica protocol, NICE-SLAM): vertex v is *seen* by view c when it is in front
+  of the camera (z > 0) and projects inside the image, 0 <= u <= W, 0 <= v <= H. A face is
+  removed only if none of its vertices is seen by any view.
+* ``frustum-depth``: as ``frustum``, and a vertex also counts as hidden from view c when it is
+  behind the sensor depth there, z > D_c(u, v) + tolerance (nearest pixel). Pixels without
+  depth (D = 0) do not hide anything (no evidence). A face is removed only if each of its
+  vertices is outside or hidden in every view.
+* ``refuse`` (ScanNet protocol, MonoSDF): the mesh's own depth is rendered into every training
+  view (z-buffer, ``core.raster``) and the depths are fused into a TSDF (``core.tsdf``,
+  voxel 0.01 m, truncation 0.03 m, depth truncation 5 m), whose zero level set replaces the
+  mesh. Surfaces no camera saw, and the insides of closed parts, disappear; the result is
+  re-meshed at the voxel size.
+
+Frames: dataset cameras are normalised (``camtoworld``, OpenCV axes) and ``worldtogt`` maps
+normalised -> metric. Writing ``worldtogt = [sigma R0 | t0]`` (a similarity), a camera's
+metric pose is ``[R0 R | worldtogt(c)]`` and metric depth = normalised depth x sigma.
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Dict, List, Optional, Sequence, Tuple
+
+import numpy as np
+
+
+@dataclass
+class View:
+    """One training camera in the metric GT frame.
+
+    cam_to_world (4,4) rigid, OpenCV axes; intrinsics (3,3); height, width in pixels;
+    depth_path: sensor z-depth file (normalised units, multiplied by ``depth_scale`` on load) or None.
+    """
+
+    cam_to_world: np.ndarray
+    intrinsics: np.ndarray
+    height: int
+    width: int
+    depth_path: Optional[Path] = None
+    depth_scale: float = 1.0
+
+    def world_to_camera(self) -> np.ndarray:
+        return np.linalg.inv(self.cam_to_world)
+
+    def load_depth(self) -> np.ndarray:
+        """Metric z-depth (H,W) float32; 0 where missing or non-finite."""
+        if self.depth_path is None:
+            raise ValueError("this view has no sensor depth")
+        depth = np.load(self.depth_path).astype(np.float32)
+        if depth.shape != (self.height, self.width):
+            raise ValueError(f"{self.depth_path}: depth of shape {depth.shape}, expected {(self.height, self.width)}")
+        depth = np.where(np.isfinite(depth), depth, 0.0) * self.depth_scale
+        return depth.astype(np.float32)
+
+
+def similarity_parts(worldtogt: np.ndarray) -> Tuple[float, np.ndarray, np.ndarray]:
+    """Split a 4x4 similarity ``x -> sigma R0 x + t0`` into (sigma, R0, t0); ValueError otherwise."""
+    m = np.asarray(worldtogt, dtype=np.float64)
+    a = m[:3, :3]
+    det = np.linalg.det(a)
+    if det <= 0:
+        raise ValueError(f"worldtogt must be a proper similarity (det > 0), det = {det:.4g}")
+    sigma = det ** (1.0 / 3.0)
+    r0 = a / sigma
+    if not np.allclose(r0 @ r0.T, np.eye(3), atol=1e-5):
+        raise ValueError("worldtogt is not a similarity (scale x rotation + translation): "
+                         "non-uniform scaling is not supported")
+    return float(sigma), r0, m[:3, 3].copy()
+
+
+def load_views(data_dir: Path, scale: float = 1.0) -> Tuple[List[View], np.ndarray]:
+    """Training views of an sdfstudio-layout dataset, in the metric GT frame.
+
+    Args:
+        data_dir: folder with ``meta_data.json``.
+        scale: image resolution factor (intrinsics and size scaled; used to render depth
+            finer than the training images). Sensor depth keeps its own resolution (scale 1).
+    Returns (views, worldtogt (4,4); identity when the dataset has none).
+    """
+    data_dir = Path(data_dir)
+    meta_path = data_dir / "meta_data.json"
+    if not meta_path.is_file():
+        raise FileNotFoundError(f"{meta_path} not found (expected an sdfstudio-layout dataset)")
+    meta = json.loads(meta_path.read_text())
+    worldtogt = np.asarray(meta.get("worldtogt", np.eye(4)), dtype=np.float64)
+    sigma, r0, t0 = similarity_parts(worldtogt)
+    height, width = int(meta["height"]), int(meta["width"])
+    views = []
+    for frame in meta["frames"]:
+        c2w = np.asarray(frame["camtoworld"], dtype=np.float64)
+        pose = np.eye(4)
+        pose[:3, :3] = r0 @ c2w[:3, :3]
+        pose[:3, 3] = sigma * (r0 @ c2w[:3, 3]) + t0
+        k = np.asarray(frame["intrinsics"], dtype=np.float64)[:3, :3].copy()
+        h, w = int(frame.get("height", height)), int(frame.get("width", width))
+        if scale != 1.0:
+            k[:2] *= scale
+            h, w = int(round(h * scale)), int(round(w * scale))
+        depth = frame.get("sensor_depth_path")
+        views.append(View(cam_to_world=pose, intrinsics=k, height=h, width=w,
+                          depth_path=(data_dir / depth) if depth else None, depth_scale=sigma))
+    return views, worldtogt
+
+
+def vertices_seen(vertices: np.ndarray, views: Sequence[View], depth_tolerance: Optional[float] = None,
+                  chunk: int = 2_000_000) -> np.ndarray:
+    """(V,) bool: the vertex is seen by at least one view (rules in the module docstring).
+
+    ``depth_tolerance`` None = frustum test only; a number = also the sensor-depth test.
+    """
+    vertices = np.asarray(vertices, dtype=np.float64)
+    seen = np.zeros(len(vertices), dtype=bool)
+    for view in views:
+        w2c = view.world_to_camera()
+        k = view.intrinsics
+        depth = view.load_depth() if depth_tolerance is not None else None
+        for s in range(0, len(vertices), chunk):
+            todo = np.nonzero(~seen[s:s + chunk])[0] + s
+            if len(todo) == 0:
+                continue
+            cam = vertices[todo] @ w2c[:3, :3].T + w2c[:3, 3]
+            z = cam[:, 2]
+            front = z > 0
+            zs = np.where(front, z, 1.0)
+            u = (k[0, 0] * cam[:, 0] + k[0, 1] * cam[:, 1]) / zs + k[0, 2]
+            v = k[1, 1] * cam[:, 1] / zs + k[1, 2]
+            ok = front & (u >= 0) & (u <= view.width) & (v >= 0) & (v <= view.height)
+            if depth is not None:
+                dh, dw = depth.shape
+                # depth may have another resolution than the (scaled) view
+                j = np.clip(np.floor(u * dw / view.width).astype(np.int64), 0, dw - 1)
+                i = np.clip(np.floor(v * dh / view.height).astype(np.int64), 0, dh - 1)
+                d = np.where(ok, depth[i * ok, j * ok], 0.0)
+                ok &= (d <= 0) | (z <= d + depth_tolerance)
+            seen[todo[ok]] = True
+    return seen
+
+
+def cull_faces(vertices: np.ndarray, faces: np.ndarray, views: Sequence[View],
+               depth_tolerance: Optional[float] = None) -> Tuple[np.ndarray, np.ndarray, Dict]:
+    """Remove the faces none of whose vertices is seen (``frustum`` / ``frustum-depth`` rules).
+
+    Returns (vertices, faces, stats) with unreferenced vertices dropped; stats has the counts
+    before/after.
+    """
+    from casa_plugin.core.tsdf import remove_unreferenced
+
+    seen = vertices_seen(vertices, views, depth_tolerance)
+    keep = seen[faces].any(axis=1)
+    new_v, new_f = remove_unreferenced(vertices, faces[keep])
+    stats = {"faces_before": int(len(faces)), "faces_after": int(len(new_f)),
+             "vertices_before": int(len(vertices)), "vertices_after": int(len(new_v)),
+             "removed_face_fraction": float(1 - keep.mean()) if len(faces) else 0.0}
+    return new_v, new_f, stats
+
+
+def refuse(vertices: np.ndarray, faces: np.ndarray, views: Sequence[View], voxel: float = 0.01,
+           trunc: float = 0.03, depth_trunc: float = 5.0,
+           interpolation: str = "bilinear") -> Tuple[np.ndarray, np.ndarray, Dict]:
+    """``refuse`` rule: render the mesh's depth into every view, TSDF-fuse, re-extract.
+
+    Returns (vertices, faces, stats) of the fused mesh, metric frame.
+    """
+    from casa_plugin.core.raster import render_depth
+    from casa_plugin.core.tsdf import extract_mesh, tsdf_fuse
+
+    depths = [render_depth(vertices, faces, v.world_to_camera(), v.intrinsics, v.height, v.width) for v in views]
+    volume = tsdf_fuse(depths, [v.intrinsics for v in views], [v.cam_to_world for v in views], voxel=voxel,
+                       trunc=trunc, depth_trunc=depth_trunc, interpolation=interpolation)
+    new_v, new_f = extract_mesh(volume)
+    stats = {"faces_before": int(len(faces)), "faces_after": int(len(new_f)),
+             "vertices_before": int(len(vertices)), "vertices_after": int(len(new_v)),
+             "tsdf_blocks": int(len(volume.keys)), "tsdf_observed_points": volume.num_observed,
+             "rendered_pixel_fraction": float(np.mean([np.mean(d > 0) for d in depths])) if depths else 0.0}
+    return new_v, new_f, stats
