@@ -13,7 +13,12 @@ FLAGS = ["--pipeline.datamanager.train-num-rays-per-batch", "64", "--pipeline.mo
          "--pipeline.model.num-samples-importance", "16", "--max-num-iterations", "100"]
 
 
+NO_SAUA = ["--pipeline.model.saua.schedule", "uniform"]  # static w = 1: needs no uncertainty caches
+
+
 def harness(method, data, tmp_path, extra=()):
+    if method == "casa-sdf" and "--pipeline.model.saua.schedule" not in extra:
+        extra = NO_SAUA + list(extra)
     argv = trainer_argv(method, "cpu", data, tmp_path, "x", method, FLAGS + list(extra))
     return Harness(build_config(method, argv), seed=0)
 
@@ -45,11 +50,19 @@ def assert_identical(a, b):
         assert torch.equal(outs_a[k], outs_b[k]), k
 
 
-@pytest.mark.parametrize("extra", [["--pipeline.model.caladt.lambda-h", "0.0"], []])
-def test_caladt_off_recovers_the_baseline_bit_for_bit(tiny_dataset, tmp_path, extra):
-    """lambda_H = 0 (any tau), or the default lambda_H = 1 while the gate is closed (tau < tau_0)."""
-    base = harness("casa-monosdf", tiny_dataset, tmp_path)
-    full = harness("casa-sdf", tiny_dataset, tmp_path, extra)
+HOST_FORMS = ["--pipeline.model.normal-loss", "l1-cos", "--pipeline.model.depth-loss", "scale-shift"]
+
+
+@pytest.mark.parametrize("extra, loss_forms", [
+    (["--pipeline.model.caladt.lambda-h", "0.0"], []),
+    ([], []),
+    (["--pipeline.model.caladt.lambda-h", "0.0"], HOST_FORMS),
+])
+def test_caladt_off_recovers_the_baseline_bit_for_bit(tiny_dataset, tmp_path, extra, loss_forms):
+    """lambda_H = 0 (any tau), or the default lambda_H = 1 while the gate is closed (tau < tau_0);
+    with the static (uniform) SAUA weight; with the paper's or the host's loss forms."""
+    base = harness("casa-monosdf", tiny_dataset, tmp_path, loss_forms)
+    full = harness("casa-sdf", tiny_dataset, tmp_path, extra + loss_forms)
     for step in (0, 5, 29):  # tau = step / 100 <= 0.3: gate closed
         assert_identical(one_step(base, step, seed=step), one_step(full, step, seed=step))
         assert full.pipeline.model.field.progress == pytest.approx(step / 100)
@@ -72,6 +85,12 @@ def test_checkpoints_load_strictly_both_ways(tiny_dataset, tmp_path):
     full.pipeline.model.load_state_dict(base.pipeline.model.state_dict(), strict=True)
     base.pipeline.model.load_state_dict(full.pipeline.model.state_dict(), strict=True)
     assert set(base.pipeline.model.state_dict()) == set(full.pipeline.model.state_dict())
+
+
+def test_saua_without_caches_is_a_clear_error(tiny_dataset, tmp_path):
+    full = harness("casa-sdf", tiny_dataset, tmp_path, ["--pipeline.model.saua.schedule", "annealing"])
+    with pytest.raises(RuntimeError, match="casa precompute"):
+        one_step(full, 1, seed=0)
 
 
 def test_angmf_signal_without_caches_is_a_clear_error(tiny_dataset, tmp_path):

@@ -1,5 +1,8 @@
 """``casa-sdf``: the full method = ``casa-monosdf`` + CALADT (field) + SAUA (prior weights).
 
+One training step: sample -> CALADT field (sdf, normals, s(x, tau)) -> NeuS weights -> render ->
+losses with per-ray SAUA weights w_prior(r, tau) from the cached maps (``prior_weights``) -> logs.
+
 The model only composes: its field is ``CaladtSDFField`` and it feeds the field the scene
 radius R, the near-surface band in field units and the training progress tau. With
 lambda_H = 0 (or g(tau) = 0) and a static prior weight it runs exactly the code of
@@ -10,14 +13,40 @@ strictly in both directions.
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from typing import List, Optional, Type
+from typing import Dict, List, Literal, Optional, Type
 
 import numpy as np
+from torch import Tensor
 
 from nerfstudio.engine.callbacks import TrainingCallback, TrainingCallbackAttributes, TrainingCallbackLocation
 
 from casa_plugin.ns.caladt import CaladtConfig, CaladtSDFField, CaladtSDFFieldConfig
 from casa_plugin.ns.model import CasaMonoSDFModel, CasaMonoSDFModelConfig
+
+
+@dataclass
+class SauaConfig:
+    """SAUA: per-ray prior weights w_prior(r, tau) from the cached U_sem / U_photo maps (casa precompute).
+
+    The objective is L_rgb + lambda_eik L_eik + mean_r w_prior(r, tau) (lambda_n L_normal(r) + lambda_d L_depth(r)).
+    """
+
+    schedule: Literal["annealing", "uniform", "static-threshold", "inverse-uncertainty"] = "annealing"
+    """Prior-weight schedule (the paper's schedule table): 'annealing' w = lambda_base exp(-eta tau / (1 - U_total + eps))
+    (Eq. saua); 'uniform' w = 1 (the baseline; needs no caches); 'static-threshold' w = 1[U_total < threshold];
+    'inverse-uncertainty' w = 1 - U_total (static, no time decay)."""
+    sources: Literal["both", "sem", "photo"] = "both"
+    """Uncertainty sources (the paper's sources table): U_total = max(U_sem, U_photo) ('both'), U_sem or U_photo."""
+    lambda_base: float = 0.1
+    """lambda_base, initial prior strength of the annealing schedule (paper: 0.1)."""
+    eta: float = 4.0
+    """eta, global annealing speed (paper: 4.0)."""
+    eps: float = 1e-3
+    """epsilon of Eq. saua (paper: 1e-3)."""
+    threshold: float = 0.5
+    """U_total threshold of the static-threshold schedule."""
+    histogram_every: int = 500
+    """Log a TensorBoard histogram of w_prior every N steps (0: never)."""
 
 
 @dataclass
@@ -29,6 +58,8 @@ class CasaSDFModelConfig(CasaMonoSDFModelConfig):
     """SDF field with the CALADT sharpness head (same parameters as the baseline's field)."""
     caladt: CaladtConfig = field(default_factory=CaladtConfig)
     """CALADT knobs (lambda_H = 0 or signal 'fixed' recovers the baseline)."""
+    saua: SauaConfig = field(default_factory=SauaConfig)
+    """SAUA knobs (schedule 'uniform' recovers the baseline)."""
 
 
 def scene_radius(metadata: dict, aabb: np.ndarray) -> float:
@@ -77,10 +108,62 @@ class CasaSDFModel(CasaMonoSDFModel):
             self.set_total_steps(trainer.config.max_num_iterations)
         callbacks.append(TrainingCallback(where_to_run=[TrainingCallbackLocation.BEFORE_TRAIN_ITERATION],
                                           update_every_num_iters=1, func=self.update_to_step))
+        if self.config.saua.histogram_every > 0:
+            callbacks.append(TrainingCallback(where_to_run=[TrainingCallbackLocation.AFTER_TRAIN_ITERATION],
+                                              update_every_num_iters=self.config.saua.histogram_every,
+                                              func=self._log_weight_histogram))
         return callbacks
+
+    # ------------------------------------------------------------------ SAUA
+
+    def prior_weights(self, outputs: Dict[str, Tensor], batch: Dict[str, Tensor]) -> Optional[Tensor]:
+        """w_prior(r, tau) per ray (R,), or None for the uniform schedule (w = 1, the baseline's code path)."""
+        from casa_plugin.core.saua import fuse_uncertainty, prior_weight
+
+        cfg = self.config.saua
+        if cfg.schedule == "uniform":
+            return None
+        needed = {"both": ("u_sem", "u_photo"), "sem": ("u_sem",), "photo": ("u_photo",)}[cfg.sources]
+        missing = [k for k in needed if k not in batch]
+        if missing:
+            raise RuntimeError(
+                f"SAUA schedule '{cfg.schedule}' needs the cached uncertainty maps ({', '.join(missing)} missing from "
+                "the batch): run `casa precompute --data DATA` and train with the uncertainty datamanager "
+                "(casa-sdf's default), or use --pipeline.model.saua.schedule uniform"
+            )
+        u_total = fuse_uncertainty(batch.get("u_sem"), batch.get("u_photo"), cfg.sources).to(self.device)
+        weights = prior_weight(u_total.reshape(-1), self.field.progress, cfg.schedule, lambda_base=cfg.lambda_base,
+                               eta=cfg.eta, eps=cfg.eps, threshold=cfg.threshold)
+        self.last_prior_weights = weights.detach()
+        return weights
+
+    def _log_weight_histogram(self, step: int) -> None:
+        from nerfstudio.utils import writer
+
+        weights = getattr(self, "last_prior_weights", None)
+        if weights is None:
+            return
+        for event_writer in writer.EVENT_WRITERS:
+            if isinstance(event_writer, writer.TensorboardWriter):
+                event_writer.tb_writer.add_histogram("saua/w_prior", weights.float().cpu(), step)
 
     def get_metrics_dict(self, outputs, batch):
         metrics = super().get_metrics_dict(outputs, batch)
         if self.training:
             metrics["caladt_gate"] = self.field.gate
+            weights = getattr(self, "last_prior_weights", None)
+            if weights is not None:
+                metrics["saua_w_prior_mean"] = float(weights.mean())
         return metrics
+
+    def get_image_metrics_and_images(self, outputs, batch):
+        from casa_plugin.core.saua import fuse_uncertainty
+        from nerfstudio.utils import colormaps
+
+        metrics, images = super().get_image_metrics_and_images(outputs, batch)
+        if "u_sem" in batch and "u_photo" in batch:
+            maps = {"u_sem": batch["u_sem"], "u_photo": batch["u_photo"]}
+            maps["u_total"] = fuse_uncertainty(maps["u_sem"], maps["u_photo"], self.config.saua.sources)
+            for name, value in maps.items():
+                images[name] = colormaps.apply_colormap(value.to(self.device)[..., None].float())
+        return metrics, images

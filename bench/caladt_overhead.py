@@ -1,0 +1,135 @@
+"""CALADT's online cost: casa-sdf with the gate fully open vs casa-monosdf, identical config.
+
+    .venv/bin/python bench/caladt_overhead.py [--data DIR] [--iters 20] [--warmup 3] [--configs cpu,paper-128rays]
+
+Time: both methods are built in ONE process and stepped alternately (base, full, base, full,
+...) on the same batches (same seeds), so machine noise hits both alike; the ratio is of the
+medians of >= 20 iterations after warm-up. Memory: on CUDA, the peak allocated memory of each
+method's steps (reset between them); on CPU each method runs in its own subprocess and the
+growth of its peak RSS over its RSS after setup is compared. The last line is
+``time_ratio=X memory_ratio=Y`` for the last configuration measured.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import resource
+import statistics
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from iteration_cost import CONFIGS, machine, rss_mb  # noqa: E402
+
+
+def build(method: str, config_name: str, data: Path, device: str):
+    from casa_plugin.cli.train import build_config, trainer_argv
+    from casa_plugin.ns.harness import Harness
+
+    recipe, flags = CONFIGS[config_name]
+    argv = trainer_argv(method, recipe, data, Path(tempfile.mkdtemp()), "bench", method,
+                        flags + ["--machine.device-type", device])
+    harness = Harness(build_config(method, argv), device=device, seed=0)
+    if method == "casa-sdf":
+        harness.pipeline.model.set_total_steps(1)  # tau = 1 from step 1 on: gate fully open
+    return harness
+
+
+def timed_step(harness, step: int, device: str) -> float:
+    import torch
+
+    from casa_plugin.ns.harness import seed_everything
+
+    seed_everything(step)
+    if device == "cuda":
+        torch.cuda.synchronize()
+    start = time.perf_counter()
+    harness.step(step)
+    if device == "cuda":
+        torch.cuda.synchronize()
+    return time.perf_counter() - start
+
+
+def interleaved(config_name: str, data: Path, iters: int, warmup: int, device: str) -> dict:
+    import torch
+
+    base, full = build("casa-monosdf", config_name, data, device), build("casa-sdf", config_name, data, device)
+    times = {"base": [], "full": []}
+    peaks = {"base": 0.0, "full": 0.0}
+    for step in range(1, warmup + iters + 1):
+        for name, harness in (("base", base), ("full", full)):
+            if device == "cuda":
+                torch.cuda.reset_peak_memory_stats()
+            t = timed_step(harness, step, device)
+            if device == "cuda":
+                peaks[name] = max(peaks[name], torch.cuda.max_memory_allocated() / 2**20)
+            if step > warmup:
+                times[name].append(t)
+    assert full.pipeline.model.field.gate == 1.0
+    med = {k: statistics.median(v) for k, v in times.items()}
+    return {"config": config_name, "median_s": med, "time_ratio": med["full"] / med["base"], "peak_mb": peaks}
+
+
+def memory_subprocess(method: str, config_name: str, data: Path, iters: int, device: str) -> float:
+    harness = build(method, config_name, data, device)
+    rss0 = rss_mb()
+    for step in range(1, iters + 1):
+        harness.step(step)
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024 - rss0
+
+
+def main() -> int:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--data", type=Path)
+    parser.add_argument("--iters", type=int, default=20)
+    parser.add_argument("--warmup", type=int, default=3)
+    parser.add_argument("--device", default=None)
+    parser.add_argument("--configs", default="cpu,paper-128rays")
+    parser.add_argument("--_memory", nargs=2, help=argparse.SUPPRESS)
+    args = parser.parse_args()
+    import torch
+
+    device = args.device or ("cuda" if torch.cuda.is_available() else "cpu")
+    if args._memory:
+        method, name = args._memory
+        print("RESULT " + json.dumps(memory_subprocess(method, name, args.data, 8, device)))
+        return 0
+    if args.iters < 20:
+        parser.error("--iters must be >= 20")
+    data = args.data
+    if data is None:
+        from casa_plugin.synth import generate_dataset
+
+        data = Path(tempfile.mkdtemp()) / "room"
+        generate_dataset(data, preset="room", seed=0, verbose=False)
+    print(f"machine: {machine()}  device: {device}" + (f" ({torch.cuda.get_device_name()})" if device == "cuda" else ""))
+    line = ""
+    for name in args.configs.split(","):
+        res = interleaved(name, data, args.iters, args.warmup, device)
+        if device == "cuda":
+            mem = {k: res["peak_mb"][k] for k in ("base", "full")}
+        else:
+            mem = {}
+            for key, method in (("base", "casa-monosdf"), ("full", "casa-sdf")):
+                out = subprocess.run([sys.executable, __file__, "--_memory", method, name, "--data", str(data),
+                                      "--device", device], capture_output=True, text=True)
+                lines = [l for l in out.stdout.splitlines() if l.startswith("RESULT ")]
+                if out.returncode != 0 or not lines:
+                    print(out.stderr[-2000:])
+                    return 1
+                mem[key] = json.loads(lines[-1][7:])
+        mem_ratio = mem["full"] / max(mem["base"], 1e-9)
+        print(f"{name:14s} base {res['median_s']['base']:.3f} s/it  full {res['median_s']['full']:.3f} s/it  "
+              f"time x{res['time_ratio']:.3f}  peak mem base {mem['base']:.0f} MB full {mem['full']:.0f} MB "
+              f"x{mem_ratio:.3f}  ({args.iters} interleaved iterations after {args.warmup} warm-up)", flush=True)
+        line = f"time_ratio={res['time_ratio']:.3f} memory_ratio={mem_ratio:.3f}"
+    print(line)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
