@@ -13,6 +13,8 @@ sensor depth of every view), refuse (render + TSDF re-fusion, MonoSDF's ScanNet 
 Default: the protocol's own (scannet: refuse, replica: frustum) when --data is given, else none.
 Meshes are expected in the metric GT frame; a mesh evidently in the normalised frame is refused
 unless --mesh-frame normalized --data DIR says how to map it (worldtogt).
+Vertices that no face uses are dropped (a point cloud without faces is used as it is; the
+scannet protocol accepts one).
 Writes the JSON (--output) and a markdown table row (same name, .md), and prints the row.
 """
 
@@ -78,6 +80,13 @@ def _load_mesh(path: Path, role: str):
         raise CasaError(f"{role} mesh {path} has no vertices")
     if not np.all(np.isfinite(vertices)):
         raise CasaError(f"{role} mesh {path} has NaN/Inf vertices")
+    if len(faces):
+        if faces.min() < 0 or faces.max() >= len(vertices):
+            raise CasaError(f"{role} mesh {path} has faces indexing missing vertices")
+        # a mesh is its surface: vertices no face uses are not part of it (a point cloud keeps all)
+        from casa_plugin.core.tsdf import remove_unreferenced
+
+        vertices, faces = remove_unreferenced(vertices, faces)
     return vertices, faces
 
 
