@@ -16,10 +16,12 @@ from typing import List, Optional
 #: subcommand modules, in the order ``casa --help`` lists them
 SUBCOMMANDS = [
     "casa_plugin.cli.synth",
+    "casa_plugin.cli.precompute",
     "casa_plugin.cli.train",
     "casa_plugin.cli.extract_mesh",
     "casa_plugin.cli.evaluate",
     "casa_plugin.cli.regions",
+    "casa_plugin.cli.report",
     "casa_plugin.cli.demo",
 ]
 
