@@ -1,0 +1,145 @@
+"""The uncertainty datamanager: the casa datamanager plus SAUA's cached U_sem / U_photo maps.
+
+On construction it loads ``casa precompute``'s cache (``DATA/casa_uncertainty`` unless
+``uncertainty_dir`` says otherwise), validates it against the dataset (image list, resolution,
+input fingerprints, cache version) and keeps the maps as plain tensors on ITS OWN device
+(``self.device``: under nerfstudio's multi-GPU launch every process holds its own copy; no
+module globals, not registered as buffers so checkpoints stay small).
+
+Batch keys it adds (the model turns them into per-ray prior weights):
+
+* ``next_train`` / ``next_eval``: ``batch["u_sem"]``, ``batch["u_photo"]`` (R,) float32 on the
+  device, looked up at ``batch["indices"]`` = [camera_idx, y, x] (absolute camera indices of
+  the split), and ``ray_bundle.metadata["u_sem"]`` (R, 1) (nerfstudio copies ray metadata to
+  every sample, for per-sample use);
+* ``next_eval_image`` and the fixed-indices eval loader: full (H, W) maps ``u_sem``, ``u_photo``.
+
+The maps never enter the dataset's image dict, so the pixel sampler and its caches are the
+host's, unchanged.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Dict, Iterator, Optional, Tuple, Type
+
+import torch
+from torch import Tensor
+
+from casa_plugin.ns.datamanager import CasaDataManager, CasaDataManagerConfig
+
+UNCERTAINTY_KEYS = ("u_sem", "u_photo")
+
+
+class CasaUncertaintyDataManager(CasaDataManager):
+    """CasaDataManager whose batches carry SAUA's cached uncertainty maps (see the module doc)."""
+
+    config: "CasaUncertaintyDataManagerConfig"
+
+    def __init__(self, config: "CasaUncertaintyDataManagerConfig", device="cpu", test_mode="val", world_size=1,
+                 local_rank=0, **kwargs) -> None:
+        self._maps: Dict[str, Tensor] = {}
+        self._frame_of: Dict[str, Tensor] = {}
+        super().__init__(config, device=device, test_mode=test_mode, world_size=world_size, local_rank=local_rank,
+                         **kwargs)
+        # inference (mesh extraction, rendering) samples no training batches: no cache needed
+        if test_mode != "inference":
+            self._load_maps()
+
+    # ------------------------------------------------------------------ loading
+    def _load_maps(self) -> None:
+        from casa_plugin.saua_cache import UncertaintyCacheError, load_uncertainty_cache
+
+        outputs = self.train_dataparser_outputs
+        data_dir = Path(self.config.dataparser.data)
+        cameras = outputs.cameras
+        height, width = int(cameras.height[0]), int(cameras.width[0])
+        train_files = list(outputs.image_filenames)
+        eval_files = list(self.eval_dataset._dataparser_outputs.image_filenames) if self.eval_dataset is not None else []
+        files = list(dict.fromkeys(train_files + eval_files))  # ordered union
+        try:
+            cache = load_uncertainty_cache(data_dir, files, height, width, self.config.uncertainty_dir)
+        except UncertaintyCacheError as err:
+            raise UncertaintyCacheError(f"{err}\n(casa-sdf's SAUA needs the pre-computed uncertainty maps; point "
+                                        "--pipeline.datamanager.uncertainty-dir at another cache if it lives "
+                                        "elsewhere)") from None
+        row = {Path(f): i for i, f in enumerate(files)}
+        self._maps = {key: torch.from_numpy(getattr(cache, key)).to(self.device) for key in UNCERTAINTY_KEYS}
+        self._frame_of = {
+            "train": torch.tensor([row[Path(f)] for f in train_files], dtype=torch.long, device=self.device),
+            "eval": torch.tensor([row[Path(f)] for f in eval_files], dtype=torch.long, device=self.device),
+        }
+        self.kappa_0 = float(cache.manifest["kappa_0"])
+        self.uncertainty_manifest = cache.manifest
+        if hasattr(self, "fixed_indices_eval_dataloader"):
+            self.fixed_indices_eval_dataloader = _WithUncertainty(self.fixed_indices_eval_dataloader, self)
+
+    # ------------------------------------------------------------------ lookups
+    def lookup_rays(self, indices: Tensor, split: str = "train") -> Dict[str, Tensor]:
+        """Per-ray maps at ``indices`` (R, 3) = [camera_idx, y, x] of ``split`` -> {key: (R,)}."""
+        if not self._maps:
+            raise RuntimeError("the SAUA uncertainty maps are not loaded (datamanager built in inference mode)")
+        idx = indices.to(self.device).long()
+        frame = self._frame_of[split][idx[:, 0]]
+        return {key: m[frame, idx[:, 1], idx[:, 2]] for key, m in self._maps.items()}
+
+    def image_maps(self, image_idx: int, split: str = "eval") -> Dict[str, Tensor]:
+        """Full (H, W) maps of image ``image_idx`` of ``split``."""
+        if not self._maps:
+            raise RuntimeError("the SAUA uncertainty maps are not loaded (datamanager built in inference mode)")
+        frame = int(self._frame_of[split][int(image_idx)])
+        return {key: m[frame] for key, m in self._maps.items()}
+
+    def _add_ray_maps(self, ray_bundle, batch: Dict, split: str) -> None:
+        maps = self.lookup_rays(batch["indices"], split)
+        batch.update(maps)
+        if ray_bundle.metadata is None:
+            ray_bundle.metadata = {}
+        ray_bundle.metadata["u_sem"] = maps["u_sem"][:, None]
+
+    # ------------------------------------------------------------------ batches
+    def next_train(self, step: int):
+        ray_bundle, batch = super().next_train(step)
+        self._add_ray_maps(ray_bundle, batch, "train")
+        return ray_bundle, batch
+
+    def next_eval(self, step: int):
+        ray_bundle, batch = super().next_eval(step)
+        self._add_ray_maps(ray_bundle, batch, "eval")
+        return ray_bundle, batch
+
+    def next_eval_image(self, step: int):
+        camera, batch = super().next_eval_image(step)
+        batch.update(self.image_maps(batch["image_idx"], "eval"))
+        return camera, batch
+
+
+class _WithUncertainty:
+    """Wraps an eval image loader (yielding (camera, batch)) to add the full maps to each batch."""
+
+    def __init__(self, loader, datamanager: CasaUncertaintyDataManager) -> None:
+        self.loader = loader
+        self.datamanager = datamanager
+
+    def __len__(self) -> int:
+        return len(self.loader)
+
+    def __iter__(self) -> Iterator[Tuple[object, Dict]]:
+        for camera, batch in self.loader:
+            batch.update(self.datamanager.image_maps(batch["image_idx"], "eval"))
+            yield camera, batch
+
+    def __getattr__(self, name):
+        if name in ("loader", "datamanager"):
+            raise AttributeError(name)
+        return getattr(self.loader, name)
+
+
+@dataclass
+class CasaUncertaintyDataManagerConfig(CasaDataManagerConfig):
+    """Casa datamanager whose batches carry SAUA's pre-computed U_sem / U_photo (``casa precompute``)."""
+
+    _target: Type = field(default_factory=lambda: CasaUncertaintyDataManager)
+    uncertainty_dir: Optional[Path] = None
+    """Folder of the SAUA cache written by `casa precompute --data DATA` (default: DATA/casa_uncertainty)."""
