@@ -26,11 +26,13 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from iteration_cost import CONFIGS, machine, rss_mb  # noqa: E402
 
 
-def build(method: str, config_name: str, data: Path, device: str):
+def build(method: str, config_name: str, data: Path, device: str, extra=()):
     from casa_plugin.cli.train import build_config, trainer_argv
     from casa_plugin.ns.harness import Harness
 
     recipe, flags = CONFIGS[config_name]
+    if method == "casa-sdf":  # isolate CALADT: SAUA's static weight (w = 1) needs no caches
+        flags = flags + ["--pipeline.model.saua.schedule", "uniform"] + list(extra)
     argv = trainer_argv(method, recipe, data, Path(tempfile.mkdtemp()), "bench", method,
                         flags + ["--machine.device-type", device])
     harness = Harness(build_config(method, argv), device=device, seed=0)
@@ -54,10 +56,11 @@ def timed_step(harness, step: int, device: str) -> float:
     return time.perf_counter() - start
 
 
-def interleaved(config_name: str, data: Path, iters: int, warmup: int, device: str) -> dict:
+def interleaved(config_name: str, data: Path, iters: int, warmup: int, device: str, xi_points: str) -> dict:
     import torch
 
-    base, full = build("casa-monosdf", config_name, data, device), build("casa-sdf", config_name, data, device)
+    base = build("casa-monosdf", config_name, data, device)
+    full = build("casa-sdf", config_name, data, device, ["--pipeline.model.caladt.xi-points", xi_points])
     times = {"base": [], "full": []}
     peaks = {"base": 0.0, "full": 0.0}
     for step in range(1, warmup + iters + 1):
@@ -74,8 +77,9 @@ def interleaved(config_name: str, data: Path, iters: int, warmup: int, device: s
     return {"config": config_name, "median_s": med, "time_ratio": med["full"] / med["base"], "peak_mb": peaks}
 
 
-def memory_subprocess(method: str, config_name: str, data: Path, iters: int, device: str) -> float:
-    harness = build(method, config_name, data, device)
+def memory_subprocess(method: str, config_name: str, data: Path, iters: int, device: str, xi_points: str) -> float:
+    extra = ["--pipeline.model.caladt.xi-points", xi_points] if method == "casa-sdf" else []
+    harness = build(method, config_name, data, device, extra)
     rss0 = rss_mb()
     for step in range(1, iters + 1):
         harness.step(step)
@@ -89,14 +93,16 @@ def main() -> int:
     parser.add_argument("--warmup", type=int, default=3)
     parser.add_argument("--device", default=None)
     parser.add_argument("--configs", default="cpu,paper-128rays")
-    parser.add_argument("--_memory", nargs=2, help=argparse.SUPPRESS)
+    parser.add_argument("--xi-points", default="per-sample,per-ray",
+                        help="CALADT xi evaluation modes to measure; the last line reports the last one")
+    parser.add_argument("--_memory", nargs=3, help=argparse.SUPPRESS)
     args = parser.parse_args()
     import torch
 
     device = args.device or ("cuda" if torch.cuda.is_available() else "cpu")
     if args._memory:
-        method, name = args._memory
-        print("RESULT " + json.dumps(memory_subprocess(method, name, args.data, 8, device)))
+        method, name, xi_points = args._memory
+        print("RESULT " + json.dumps(memory_subprocess(method, name, args.data, 8, device, xi_points)))
         return 0
     if args.iters < 20:
         parser.error("--iters must be >= 20")
@@ -109,24 +115,26 @@ def main() -> int:
     print(f"machine: {machine()}  device: {device}" + (f" ({torch.cuda.get_device_name()})" if device == "cuda" else ""))
     line = ""
     for name in args.configs.split(","):
-        res = interleaved(name, data, args.iters, args.warmup, device)
-        if device == "cuda":
-            mem = {k: res["peak_mb"][k] for k in ("base", "full")}
-        else:
-            mem = {}
-            for key, method in (("base", "casa-monosdf"), ("full", "casa-sdf")):
-                out = subprocess.run([sys.executable, __file__, "--_memory", method, name, "--data", str(data),
-                                      "--device", device], capture_output=True, text=True)
-                lines = [l for l in out.stdout.splitlines() if l.startswith("RESULT ")]
-                if out.returncode != 0 or not lines:
-                    print(out.stderr[-2000:])
-                    return 1
-                mem[key] = json.loads(lines[-1][7:])
-        mem_ratio = mem["full"] / max(mem["base"], 1e-9)
-        print(f"{name:14s} base {res['median_s']['base']:.3f} s/it  full {res['median_s']['full']:.3f} s/it  "
-              f"time x{res['time_ratio']:.3f}  peak mem base {mem['base']:.0f} MB full {mem['full']:.0f} MB "
-              f"x{mem_ratio:.3f}  ({args.iters} interleaved iterations after {args.warmup} warm-up)", flush=True)
-        line = f"time_ratio={res['time_ratio']:.3f} memory_ratio={mem_ratio:.3f}"
+        for xi_points in args.xi_points.split(","):
+            res = interleaved(name, data, args.iters, args.warmup, device, xi_points)
+            if device == "cuda":
+                mem = {k: res["peak_mb"][k] for k in ("base", "full")}
+            else:
+                mem = {}
+                for key, method in (("base", "casa-monosdf"), ("full", "casa-sdf")):
+                    out = subprocess.run([sys.executable, __file__, "--_memory", method, name, xi_points,
+                                          "--data", str(data), "--device", device], capture_output=True, text=True)
+                    lines = [l for l in out.stdout.splitlines() if l.startswith("RESULT ")]
+                    if out.returncode != 0 or not lines:
+                        print(out.stderr[-2000:])
+                        return 1
+                    mem[key] = json.loads(lines[-1][7:])
+            mem_ratio = mem["full"] / max(mem["base"], 1e-9)
+            print(f"{name:14s} xi {xi_points:10s} base {res['median_s']['base']:.3f} s/it  full "
+                  f"{res['median_s']['full']:.3f} s/it  time x{res['time_ratio']:.3f}  peak mem base {mem['base']:.0f} MB "
+                  f"full {mem['full']:.0f} MB x{mem_ratio:.3f}  ({args.iters} interleaved iterations after "
+                  f"{args.warmup} warm-up)", flush=True)
+            line = f"time_ratio={res['time_ratio']:.3f} memory_ratio={mem_ratio:.3f}"
     print(line)
     return 0
 

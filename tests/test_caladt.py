@@ -183,3 +183,18 @@ def test_normals_without_graph_match_autograd_normals():
     xr = x.clone().requires_grad_(True)
     g = torch.autograd.grad(field.forward_geonetwork(xr)[:, 0].sum(), xr)[0]
     assert torch.allclose(n, torch.nn.functional.normalize(g, dim=-1), atol=1e-6)
+
+
+def test_per_ray_xi_uses_the_sample_closest_to_the_surface():
+    sdf_fn, normal = sphere([0.0, 0.0, 0.0], 0.2)
+    # 2 rays x 3 samples along +x through the sphere surface at x = 0.2; ray 2 is far away
+    xs = torch.tensor([[0.17, 0.2, 0.26], [0.9, 0.95, 1.0]], dtype=torch.float64)
+    points = torch.zeros(6, 3, dtype=torch.float64)
+    points[:, 0] = xs.reshape(-1)
+    kwargs = dict(band=0.05, delta=0.002, radius=1.0, gate=1.0)
+    psi_s, xi_s = caladt_modulation(points, sdf_fn(points), normal(points), normal, **kwargs)
+    psi_r, xi_r = caladt_modulation(points, sdf_fn(points), normal(points), normal, per_ray=(2, 3), **kwargs)
+    expected = math.tanh(1 / 0.2)
+    assert xi_r[:2].tolist() == pytest.approx([expected, expected], rel=0.02)  # shared by the near samples
+    assert xi_r[2] == 0 and (xi_r[3:] == 0).all()  # |f| = 0.06 > band; ray 2 has no near sample
+    assert float(xi_s[1]) == pytest.approx(float(xi_r[1]), rel=1e-6)  # at the closest sample both modes agree

@@ -11,7 +11,7 @@ Pure functions on tensors (no nerfstudio):
 
 from __future__ import annotations
 
-from typing import Callable, Tuple
+from typing import Callable, Optional, Tuple
 
 import torch
 from torch import Tensor
@@ -102,6 +102,7 @@ def caladt_modulation(
     alpha_h: float = 2.0,
     signal: str = "curvature",
     xi_signal: Tensor = None,
+    per_ray: Optional[Tuple[int, int]] = None,
 ) -> Tuple[Tensor, Tensor]:
     """Psi_H and xi for a batch of samples, evaluated only near the surface.
 
@@ -117,6 +118,11 @@ def caladt_modulation(
         gate, lambda_h, alpha_h: g(tau), lambda_H, alpha_H.
         signal: "curvature" (xi from |H_est|), "angmf" (xi = the given ``xi_signal`` (N,), e.g.
             the ray pixel's U_sem), or "fixed" (xi = 0: Psi_H = 1).
+        per_ray: None = |H_est| at every near-surface sample (the paper's per-sample xi(x)); or
+            (R, S) = the samples are R rays x S samples (row-major): |H_est| is evaluated once per ray,
+            at its near-surface sample of smallest |f|, and shared by that ray's near-surface
+            samples (2 normal queries per ray instead of 2 per near sample; an approximation where
+            a ray passes within the band of two different surfaces).
     Returns:
         psi (N,), xi (N,).
     """
@@ -125,7 +131,17 @@ def caladt_modulation(
     if signal == "fixed" or gate == 0.0 or lambda_h == 0.0:
         return torch.ones_like(sdf), xi
     near = sdf.abs() < band
-    if signal == "curvature":
+    if signal == "curvature" and per_ray is not None:
+        rays, samples = per_ray
+        abs_sdf = torch.where(near, sdf.abs(), torch.full_like(sdf, float("inf"))).reshape(rays, samples)
+        closest = abs_sdf.argmin(dim=1)
+        has_near = torch.isfinite(abs_sdf.gather(1, closest[:, None])[:, 0])
+        if bool(has_near.any()):
+            flat = (torch.arange(rays, device=sdf.device) * samples + closest)[has_near]
+            xi_ray = torch.zeros(rays, dtype=sdf.dtype, device=sdf.device)
+            xi_ray[has_near] = xi_from_curvature(curvature_proxy(points[flat], normals[flat], normal_fn, delta), radius)
+            xi = torch.where(near, xi_ray[:, None].expand(rays, samples).reshape(-1), xi)
+    elif signal == "curvature":
         if bool(near.any()):
             h_est = curvature_proxy(points[near], normals[near], normal_fn, delta)
             xi[near] = xi_from_curvature(h_est, radius)

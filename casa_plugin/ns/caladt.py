@@ -50,6 +50,9 @@ class CaladtConfig:
     """xi is evaluated only where |f(x)| < band_m metres (converted with the dataset's recorded scale); 0 elsewhere."""
     delta_rel: float = 0.01
     """Finite-difference step delta = delta_rel * R (paper: 0.01 R)."""
+    xi_points: Literal["per-sample", "per-ray"] = "per-sample"
+    """Where |H_est| is evaluated: at every near-surface sample (the paper), or once per ray at its sample
+    closest to the surface, shared by the ray's near-surface samples (cheaper; see bench/caladt_overhead.py)."""
     radius: Optional[float] = None
     """R, radius of the scene's bounding sphere in the field frame; None = the dataset's scene_box radius
     (meta_data.json scene_box.radius), else the half-diagonal of the scene box."""
@@ -122,6 +125,7 @@ class CaladtSDFField(CasaSDFField):
                 points, sdf.detach(), normals, self.normals_no_graph,
                 band=self.caladt_band, delta=cfg.delta_rel * self.caladt_radius, radius=self.caladt_radius,
                 gate=self.gate, lambda_h=cfg.lambda_h, alpha_h=cfg.alpha_h, signal=cfg.signal, xi_signal=xi_signal,
+                per_ray=tuple(sdf.shape[:2]) if cfg.xi_points == "per-ray" and sdf.dim() == 3 else None,
             )
         return psi.reshape(sdf.shape)
 
