@@ -107,3 +107,22 @@ def test_ns_train_checkpoint_resume_and_extract_mesh(tiny_dataset, tmp_path, no_
     info = json.loads(out_mesh.with_suffix(".json").read_text())
     assert info["frame"] == "gt" and info["step"] == 19 and info["training_finished"] is True
     assert "metric GT frame" in capsys.readouterr().out
+
+
+@pytest.mark.slow
+def test_switch_caladt_on_in_an_existing_baseline_run(tiny_dataset, tmp_path, no_network):
+    """The README's command: continue a casa-monosdf run as casa-sdf with --load-dir."""
+    from nerfstudio.scripts.train import main as ns_train_main
+
+    base = tiny_config(tiny_dataset, tmp_path / "out", 6)
+    ns_train_main(base)
+    ckpt_dir = base.get_base_dir() / "nerfstudio_models"
+    argv = trainer_argv("casa-sdf", "cpu", tiny_dataset, tmp_path / "out", "tiny", "caladt",
+                        TINY_FLAGS + ["--max-num-iterations", "4", "--steps-per-save", "4",
+                                      "--pipeline.model.saua.schedule", "uniform", "--load-dir", str(ckpt_dir)])
+    full = build_config("casa-sdf", argv)
+    ns_train_main(full)
+    state = torch.load(full.get_base_dir() / "nerfstudio_models" / "step-000000009.ckpt", map_location="cpu",
+                       weights_only=True)
+    first = torch.load(ckpt_dir / "step-000000005.ckpt", map_location="cpu", weights_only=True)
+    assert set(state["pipeline"]) == set(first["pipeline"])
