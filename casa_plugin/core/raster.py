@@ -70,20 +70,16 @@ def rasterize(screen: np.ndarray, faces: np.ndarray, height: int, width: int, pe
         return zbuf.reshape(height, width).numpy(), fbuf.reshape(height, width).numpy()
     tri = screen[faces]  # (F,3,3)
     ok = np.all(np.isfinite(tri), axis=(1, 2)) & np.all(tri[:, :, 2] > near, axis=1)
+    keep = np.nonzero(ok)[0]
+    tri = tri[keep]
     xs, ys = tri[:, :, 0], tri[:, :, 1]
-    with np.errstate(invalid="ignore"):
-        x0 = np.ceil(np.nanmin(xs, axis=1) - 0.5)
-        x1 = np.floor(np.nanmax(xs, axis=1) - 0.5)
-        y0 = np.ceil(np.nanmin(ys, axis=1) - 0.5)
-        y1 = np.floor(np.nanmax(ys, axis=1) - 0.5)
-    x0 = np.clip(np.nan_to_num(x0, nan=0.0), 0, width)
-    y0 = np.clip(np.nan_to_num(y0, nan=0.0), 0, height)
-    x1 = np.clip(np.nan_to_num(x1, nan=-1.0), -1, width - 1)
-    y1 = np.clip(np.nan_to_num(y1, nan=-1.0), -1, height - 1)
+    x0 = np.clip(np.ceil(xs.min(axis=1) - 0.5), 0, width)
+    x1 = np.clip(np.floor(xs.max(axis=1) - 0.5), -1, width - 1)
+    y0 = np.clip(np.ceil(ys.min(axis=1) - 0.5), 0, height)
+    y1 = np.clip(np.floor(ys.max(axis=1) - 0.5), -1, height - 1)
     nx = (x1 - x0 + 1).astype(np.int64)
     ny = (y1 - y0 + 1).astype(np.int64)
-    ok &= (nx > 0) & (ny > 0)
-    sel = np.nonzero(ok)[0]
+    sel = np.nonzero((nx > 0) & (ny > 0))[0]
     if len(sel) == 0:
         return zbuf.reshape(height, width).numpy(), fbuf.reshape(height, width).numpy()
     counts = nx[sel] * ny[sel]
@@ -95,6 +91,8 @@ def rasterize(screen: np.ndarray, faces: np.ndarray, height: int, width: int, pe
         stop = max(stop, start + 1)
         _raster_chunk(sel[start:stop], counts[start:stop], tri, x0, y0, nx, width, perspective, zbuf, fbuf)
         start = stop
+    hit = fbuf >= 0
+    fbuf[hit] = torch.from_numpy(keep)[fbuf[hit]]  # chunk face ids index the kept faces
     return zbuf.reshape(height, width).numpy(), fbuf.reshape(height, width).numpy()
 
 
@@ -137,14 +135,18 @@ def render_depth(vertices: np.ndarray, faces: np.ndarray, world_to_camera: np.nd
                  height: int, width: int, max_candidates: int = 4_000_000) -> np.ndarray:
     """Z-depth image (H,W) of a mesh seen by a pinhole OpenCV camera; 0 where nothing is hit.
 
-    Faces entirely outside the view frustum are skipped before rasterisation.
+    Faces entirely outside the view frustum (all vertices beyond one image border, Cohen-
+    Sutherland out-codes) or with a vertex behind the camera are skipped before rasterisation.
     """
     screen = project_perspective(vertices, world_to_camera, intrinsics)
-    tri = screen[faces]
+    x, y, z = screen[:, 0], screen[:, 1], screen[:, 2]
     with np.errstate(invalid="ignore"):
-        visible = ~(np.all(tri[:, :, 0] < 0, axis=1) | np.all(tri[:, :, 0] > width, axis=1)
-                    | np.all(tri[:, :, 1] < 0, axis=1) | np.all(tri[:, :, 1] > height, axis=1))
-    visible &= np.all(tri[:, :, 2] > 0, axis=1)
-    depth, _ = rasterize(screen, faces[visible], height, width, perspective=True, max_candidates=max_candidates)
+        code = ((x < 0).astype(np.uint8) | ((x > width) << 1).astype(np.uint8) | ((y < 0) << 2).astype(np.uint8)
+                | ((y > height) << 3).astype(np.uint8) | ((~(z > 1e-6)) << 4).astype(np.uint8))
+    fc = code[faces]
+    outside = (fc[:, 0] & fc[:, 1] & fc[:, 2]) != 0
+    behind = ((fc[:, 0] | fc[:, 1] | fc[:, 2]) & 16) != 0
+    depth, _ = rasterize(screen, faces[~outside & ~behind], height, width, perspective=True,
+                         max_candidates=max_candidates)
     depth[~np.isfinite(depth)] = 0.0
     return depth

@@ -3,6 +3,8 @@
 Grid points sit at ``x = voxel * (i, j, k)`` (integers); they are stored in blocks of
 ``block^3`` points, allocated only where some depth sample lies within ``trunc`` (the
 classic scalable-TSDF layout), so memory follows the surface area, not the room volume.
+As in the reference's scalable volume, each view updates only the blocks its own depth
+samples touch (``tsdf_fuse``); ``integrate`` can also update every allocated block in view.
 
 For a view with camera-to-world ``T = [R | t]`` (rigid, OpenCV axes), intrinsics ``K`` and
 z-depth image ``D`` (0 = no measurement), a grid point x with camera coordinates
@@ -65,20 +67,23 @@ def backproject(depth: np.ndarray, intrinsics: np.ndarray, cam_to_world: np.ndar
     return cam @ c2w[:3, :3].T + c2w[:3, 3]
 
 
-def allocate(depths: Iterable[np.ndarray], intrinsics: Sequence[np.ndarray], cam_to_world: Sequence[np.ndarray],
-             voxel: float, trunc: float, depth_trunc: float, block: int) -> np.ndarray:
-    """Block keys (B,3) whose points may lie within ``trunc`` of a depth sample of some view."""
+def touched_blocks(depth: np.ndarray, intrinsics: np.ndarray, cam_to_world: np.ndarray, voxel: float,
+                   trunc: float, depth_trunc: float, block: int) -> np.ndarray:
+    """Packed keys (sorted, unique) of the blocks within ``trunc`` of some depth sample of one view."""
     size = voxel * block
     steps = np.unique(np.concatenate([np.arange(-trunc, trunc, size), [trunc]]))
     offsets = np.stack(np.meshgrid(steps, steps, steps, indexing="ij"), -1).reshape(-1, 3)
-    keys = []
-    for depth, k, c2w in zip(depths, intrinsics, cam_to_world):
-        pts = backproject(depth, k, c2w, depth_trunc)
-        if len(pts) == 0:
-            continue
-        # a point's trunc-cube: the blocks of its corners (and of the points between, if trunc > block)
-        view_keys = [np.floor((pts + off) / size).astype(np.int64) for off in offsets]
-        keys.append(np.unique(_pack(np.concatenate(view_keys))))
+    pts = backproject(depth, intrinsics, cam_to_world, depth_trunc)
+    if len(pts) == 0:
+        return np.zeros(0, dtype=np.int64)
+    # a point's trunc-cube: the blocks of its corners (and of the points between, if trunc > block)
+    return np.unique(_pack(np.concatenate([np.floor((pts + off) / size).astype(np.int64) for off in offsets])))
+
+
+def allocate(depths: Iterable[np.ndarray], intrinsics: Sequence[np.ndarray], cam_to_world: Sequence[np.ndarray],
+             voxel: float, trunc: float, depth_trunc: float, block: int) -> np.ndarray:
+    """Block keys (B,3) whose points may lie within ``trunc`` of a depth sample of some view."""
+    keys = [touched_blocks(d, k, c, voxel, trunc, depth_trunc, block) for d, k, c in zip(depths, intrinsics, cam_to_world)]
     if not keys:
         return np.zeros((0, 3), dtype=np.int64)
     return _unpack(np.unique(np.concatenate(keys)))
@@ -99,35 +104,6 @@ def _pack(keys: np.ndarray) -> np.ndarray:
 def _unpack(packed: np.ndarray) -> np.ndarray:
     mask = (1 << _BITS) - 1
     return np.stack([packed >> (2 * _BITS), (packed >> _BITS) & mask, packed & mask], axis=1) - _OFF
-
-
-def _read_depth(depth: np.ndarray, u: np.ndarray, v: np.ndarray, trunc: float, interpolation: str) -> np.ndarray:
-    """Depth (float32 image, 0 = invalid) at continuous pixel coordinates (u = column, v = row;
-    centres at +0.5); 0 where invalid or outside."""
-    h, w = depth.shape
-    dep = depth
-    j = np.floor(u).astype(np.int64)
-    i = np.floor(v).astype(np.int64)
-    inside = (j >= 0) & (j < w) & (i >= 0) & (i < h)
-    out = np.zeros(len(u), dtype=np.float32)
-    out[inside] = dep[i[inside], j[inside]]
-    if interpolation == "nearest":
-        return out
-    if interpolation != "bilinear":
-        raise ValueError(f"interpolation must be 'nearest' or 'bilinear', got {interpolation!r}")
-    x, y = u - 0.5, v - 0.5
-    j0, i0 = np.floor(x).astype(np.int64), np.floor(y).astype(np.int64)
-    ok = inside & (j0 >= 0) & (j0 + 1 < w) & (i0 >= 0) & (i0 + 1 < h)
-    idx = np.nonzero(ok)[0]
-    a, b = i0[idx], j0[idx]
-    d00, d01, d10, d11 = dep[a, b], dep[a, b + 1], dep[a + 1, b], dep[a + 1, b + 1]
-    stack = np.stack([d00, d01, d10, d11])
-    good = (stack.min(axis=0) > 0) & (stack.max(axis=0) - stack.min(axis=0) < trunc)
-    fx = (x[idx] - b).astype(np.float32)
-    fy = (y[idx] - a).astype(np.float32)
-    bil = (d00 * (1 - fx) * (1 - fy) + d01 * fx * (1 - fy) + d10 * (1 - fx) * fy + d11 * fx * fy)
-    out[idx[good]] = bil[good]
-    return out
 
 
 def _visible_blocks(keys: np.ndarray, block_size: float, w2c: np.ndarray, k: np.ndarray, h: int, w: int,
@@ -152,52 +128,89 @@ def _visible_blocks(keys: np.ndarray, block_size: float, w2c: np.ndarray, k: np.
 
 
 def integrate(volume: TSDFVolume, depth: np.ndarray, intrinsics: np.ndarray, cam_to_world: np.ndarray,
-              depth_trunc: float = 5.0, interpolation: str = "bilinear") -> int:
+              depth_trunc: float = 5.0, interpolation: str = "bilinear", blocks: Optional[np.ndarray] = None) -> int:
     """Fuse one z-depth image (H,W) into ``volume`` in place (update rule in the module docstring).
 
-    Returns the number of grid points updated.
+    ``blocks``: indices of the blocks to update (default: every allocated block that can be in
+    view). Returns the number of grid points updated.
     """
+    if interpolation not in ("nearest", "bilinear"):
+        raise ValueError(f"interpolation must be 'nearest' or 'bilinear', got {interpolation!r}")
     k = np.asarray(intrinsics, dtype=np.float64)[:3, :3]
     c2w = np.asarray(cam_to_world, dtype=np.float64)
     w2c = np.linalg.inv(c2w)
     h, w = depth.shape
     depth = np.where(np.isfinite(depth), depth, 0.0).astype(np.float32)
     b = volume.block
-    sel = np.nonzero(_visible_blocks(volume.keys, volume.voxel * b, w2c, k, h, w,
-                                     depth_trunc + volume.trunc))[0]
+    trunc = volume.trunc
+    if blocks is None:
+        sel = np.nonzero(_visible_blocks(volume.keys, volume.voxel * b, w2c, k, h, w, depth_trunc + trunc))[0]
+    else:
+        sel = np.asarray(blocks, dtype=np.int64)
     if len(sel) == 0:
         return 0
     local = np.stack(np.meshgrid(np.arange(b), np.arange(b), np.arange(b), indexing="ij"), -1).reshape(-1, 3)
+    flat_t = volume.tsdf.reshape(-1)  # views: updated in place
+    flat_w = volume.weight.reshape(-1)
     updated = 0
-    # chunks of blocks keep the temporaries small
-    step = max(1, 2_000_000 // (b ** 3))
+    step = max(1, 2_000_000 // (b ** 3))  # blocks per chunk: bounded temporaries
     rot = (w2c[:3, :3] * volume.voxel).astype(np.float32)
     for s in range(0, len(sel), step):
         blocks = sel[s:s + step]
-        idx = (volume.keys[blocks, None, :] * b + local[None]).reshape(-1, 3)
-        # camera coordinates (float64 translation, float32 rest: grid indices are exact)
         origin = (volume.keys[blocks[0]] * b).astype(np.float64)
-        cam = (idx - origin).astype(np.float32) @ rot.T + (w2c[:3, :3] @ (origin * volume.voxel) + w2c[:3, 3]).astype(np.float32)
+        rel = (volume.keys[blocks, None, :] * b + local[None]).reshape(-1, 3) - origin.astype(np.int64)
+        # camera coordinates: float64 for the chunk origin, float32 for the (exact, small) offsets
+        cam = rel.astype(np.float32) @ rot.T + (w2c[:3, :3] @ (origin * volume.voxel) + w2c[:3, 3]).astype(np.float32)
         z = cam[:, 2]
         front = z > 1e-6
         zs = np.where(front, z, 1.0)
         u = (k[0, 0] * cam[:, 0] + k[0, 1] * cam[:, 1]) / zs + k[0, 2]
         v = k[1, 1] * cam[:, 1] / zs + k[1, 2]
-        d = _read_depth(depth, u, v, volume.trunc, interpolation)
-        sdf = d - z
-        ok = front & (d > 0) & (d <= depth_trunc) & (sdf >= -volume.trunc)
+        sub = np.nonzero(front & (u >= 0) & (u < w) & (v >= 0) & (v < h))[0]
+        if len(sub) == 0:
+            continue
+        us, vs, zsub = u[sub], v[sub], z[sub]
+        d = depth[vs.astype(np.int64), us.astype(np.int64)]  # nearest pixel (u, v >= 0: truncation = floor)
+        sdf = d - zsub
+        # a bilinear read differs from the nearest one by < trunc: points with nearest sdf < -2 trunc
+        # are skipped either way, and those beyond +2 trunc get tsdf = 1 either way
+        keep = (d > 0) & (d <= depth_trunc) & (sdf >= -2 * trunc)
+        sub, us, vs, zsub, d, sdf = sub[keep], us[keep], vs[keep], zsub[keep], d[keep], sdf[keep]
+        if interpolation == "bilinear":
+            band = np.nonzero(np.abs(sdf) <= 2 * trunc)[0]
+            d[band] = _bilinear_depth(depth, us[band], vs[band], d[band], trunc)
+            sdf = d - zsub
+        ok = (d > 0) & (d <= depth_trunc) & (sdf >= -trunc)
         if not ok.any():
             continue
-        t_new = np.minimum(1.0, sdf[ok] / volume.trunc).astype(np.float32)
-        flat_t = volume.tsdf[blocks].reshape(-1)
-        flat_w = volume.weight[blocks].reshape(-1)
-        wt = flat_w[ok]
-        flat_t[ok] = (flat_t[ok] * wt + t_new) / (wt + 1.0)
-        flat_w[ok] = wt + 1.0
-        volume.tsdf[blocks] = flat_t.reshape(-1, b, b, b)
-        volume.weight[blocks] = flat_w.reshape(-1, b, b, b)
-        updated += int(ok.sum())
+        sub = sub[ok]
+        gidx = blocks[sub // (b ** 3)] * (b ** 3) + sub % (b ** 3)
+        t_new = np.minimum(1.0, sdf[ok] / trunc).astype(np.float32)
+        wt = flat_w[gidx]
+        flat_t[gidx] = (flat_t[gidx] * wt + t_new) / (wt + 1.0)
+        flat_w[gidx] = wt + 1.0
+        updated += len(gidx)
     return updated
+
+
+def _bilinear_depth(depth: np.ndarray, u: np.ndarray, v: np.ndarray, nearest: np.ndarray, trunc: float) -> np.ndarray:
+    """Bilinear depth between the 4 pixel centres around (u, v) where all 4 are valid and within
+    ``trunc`` of each other; ``nearest`` elsewhere."""
+    h, w = depth.shape
+    x, y = u - 0.5, v - 0.5
+    j0, i0 = np.floor(x).astype(np.int64), np.floor(y).astype(np.int64)
+    out = nearest.copy()
+    idx = np.nonzero((j0 >= 0) & (j0 + 1 < w) & (i0 >= 0) & (i0 + 1 < h))[0]
+    a, c = i0[idx], j0[idx]
+    d00, d01, d10, d11 = depth[a, c], depth[a, c + 1], depth[a + 1, c], depth[a + 1, c + 1]
+    lo = np.minimum(np.minimum(d00, d01), np.minimum(d10, d11))
+    hi = np.maximum(np.maximum(d00, d01), np.maximum(d10, d11))
+    good = (lo > 0) & (hi - lo < trunc)
+    fx = (x[idx] - c).astype(np.float32)
+    fy = (y[idx] - a).astype(np.float32)
+    bil = (d00 * (1 - fx) * (1 - fy) + d01 * fx * (1 - fy) + d10 * (1 - fx) * fy + d11 * fx * fy)
+    out[idx[good]] = bil[good]
+    return out
 
 
 def tsdf_fuse(depths: Sequence[np.ndarray], intrinsics: Sequence[np.ndarray], cam_to_world: Sequence[np.ndarray],
@@ -214,12 +227,15 @@ def tsdf_fuse(depths: Sequence[np.ndarray], intrinsics: Sequence[np.ndarray], ca
     """
     if trunc <= 0 or voxel <= 0:
         raise ValueError(f"voxel and trunc must be > 0 (got {voxel}, {trunc})")
-    keys = allocate(depths, intrinsics, cam_to_world, voxel, trunc, depth_trunc, block)
+    per_view = [touched_blocks(d, k, c, voxel, trunc, depth_trunc, block)
+                for d, k, c in zip(depths, intrinsics, cam_to_world)]
+    packed = np.unique(np.concatenate(per_view)) if per_view else np.zeros(0, dtype=np.int64)
+    keys = _unpack(packed) if len(packed) else np.zeros((0, 3), dtype=np.int64)
     shape = (len(keys), block, block, block)
     volume = TSDFVolume(voxel=voxel, trunc=trunc, block=block, keys=keys,
                         tsdf=np.ones(shape, dtype=np.float32), weight=np.zeros(shape, dtype=np.float32))
-    for depth, k, c2w in zip(depths, intrinsics, cam_to_world):
-        integrate(volume, depth, k, c2w, depth_trunc, interpolation)
+    for depth, k, c2w, touched in zip(depths, intrinsics, cam_to_world, per_view):
+        integrate(volume, depth, k, c2w, depth_trunc, interpolation, blocks=np.searchsorted(packed, touched))
     return volume
 
 
