@@ -200,7 +200,7 @@ def closest_point_on_triangles(p: np.ndarray, a: np.ndarray, b: np.ndarray, c: n
 
 
 def nearest_triangles(points: np.ndarray, vertices: np.ndarray, faces: np.ndarray, k_vertices: int = 3,
-                      k_centroids: int = 3, chunk: int = 200_000) -> Tuple[np.ndarray, np.ndarray]:
+                      k_centroids: int = 3, chunk: int = 20_000) -> Tuple[np.ndarray, np.ndarray]:
     """Index (N,) of each point's nearest triangle and the distance (N,) to it.
 
     Candidates: the triangles incident to the point's ``k_vertices`` nearest vertices and the
