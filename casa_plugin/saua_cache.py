@@ -38,7 +38,7 @@ import json
 import os
 import platform
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Callable, Dict, List, Optional, Sequence, Tuple
 
@@ -72,7 +72,8 @@ class PrecomputeOptions:
     kappa_dir: Optional[Path] = None
     source_views: int = 8
     warp: str = "depth"
-    occlusion_tolerance: float = 0.1
+    occlusion_tolerance: Optional[float] = None
+    """relative slack of the occlusion test (None: ``photometric.OCCLUSION_TOLERANCE``)."""
     device: str = "cpu"
     force: bool = False
     output_dir: Optional[Path] = None
@@ -303,6 +304,10 @@ def precompute(data_dir: Path, options: PrecomputeOptions, log: Optional[Log] = 
     t_start = time.perf_counter()
     data_dir = Path(data_dir).expanduser().absolute()
     opts = options
+    if opts.occlusion_tolerance is None:
+        opts = replace(opts, occlusion_tolerance=P.OCCLUSION_TOLERANCE)
+    if not 0 <= opts.occlusion_tolerance:
+        raise PrecomputeError(f"--occlusion-tolerance must be >= 0, got {opts.occlusion_tolerance}")
     if opts.kappa not in KAPPA_SOURCES:
         raise PrecomputeError(f"--kappa must be one of {', '.join(KAPPA_SOURCES)}, got {opts.kappa!r}")
     if opts.warp not in P.WARP_MODES:

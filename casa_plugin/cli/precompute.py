@@ -54,10 +54,13 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
     p.add_argument("--warp", choices=["depth", "plane"], default="depth",
                    help="depth: per-pixel reprojection of the prior depth; plane: per-patch homography from the "
                         "prior depth and normal (slower) (default: depth)")
-    p.add_argument("--occlusion-tolerance", type=float, default=0.1, metavar="T",
+    p.add_argument("--occlusion-tolerance", type=float, default=None, metavar="T",
                    help="a warped point is occluded when its source z-depth exceeds (1+T) x the source's prior "
-                        "depth (default: 0.1)")
+                        "depth (default: 0.1, casa_plugin.core.photometric.OCCLUSION_TOLERANCE)")
     p.add_argument("--device", default="auto", help="cpu, cuda, cuda:N or auto (default: auto = cuda if present)")
+    p.add_argument("--threads", type=int, default=0, metavar="N",
+                   help="CPU threads for torch (default: 0 = torch's default; on a busy shared machine 1 is often "
+                        "faster than 2, see README)")
     p.add_argument("--output-dir", type=Path, default=None, metavar="D",
                    help="cache folder (default: DATA/casa_uncertainty)")
     p.add_argument("--force", action="store_true", help="recompute every map (and rerun AngMF)")
@@ -69,6 +72,12 @@ def run(args: argparse.Namespace) -> int:
     from casa_plugin.cli import CasaError
     from casa_plugin.saua_cache import PrecomputeError, PrecomputeOptions, precompute
 
+    if args.threads < 0:
+        raise CasaError(f"--threads must be >= 0, got {args.threads}")
+    if args.threads:
+        import torch
+
+        torch.set_num_threads(args.threads)
     opts = PrecomputeOptions(
         kappa=args.kappa, angmf_checkpoint=args.angmf_checkpoint, kappa_dir=args.kappa_dir,
         source_views=args.source_views, warp=args.warp, occlusion_tolerance=args.occlusion_tolerance,
