@@ -97,3 +97,51 @@ def test_angmf_signal_without_caches_is_a_clear_error(tiny_dataset, tmp_path):
     full = harness("casa-sdf", tiny_dataset, tmp_path, ["--pipeline.model.caladt.signal", "angmf"])
     with pytest.raises(RuntimeError, match="casa precompute"):
         one_step(full, 95, seed=0)
+
+
+@pytest.fixture(scope="module")
+def tiny_with_caches(tiny_dataset, tmp_path_factory):
+    """A copy of `tiny` with SAUA caches from the synthetic kappa (casa precompute)."""
+    import shutil
+
+    from casa_plugin.cli import main as casa_main
+
+    root = tmp_path_factory.mktemp("saua") / "scene"
+    shutil.copytree(tiny_dataset, root)
+    assert casa_main(["precompute", "--data", str(root), "--kappa", "synthetic", "--source-views", "4"]) == 0
+    return root
+
+
+def test_saua_weights_are_eq_saua_of_the_cached_maps(tiny_with_caches, tmp_path):
+    from casa_plugin.core.saua import prior_weight
+
+    full = harness("casa-sdf", tiny_with_caches, tmp_path, ["--pipeline.model.saua.schedule", "annealing",
+                                                            "--pipeline.model.caladt.lambda-h", "0.0"])
+    model = full.pipeline.model
+    seed_everything(3)
+    _, batch = full.pipeline.datamanager.next_train(50)
+    assert batch["u_sem"].shape == (64,) and batch["u_photo"].shape == (64,)
+    u_total = torch.maximum(batch["u_sem"], batch["u_photo"])
+    model.field.set_progress(0.5)
+    weights = model.prior_weights({}, batch)
+    expected = 0.1 * torch.exp(-4.0 * 0.5 / (1.0 - u_total + 1e-3))
+    assert torch.allclose(weights, expected)
+    assert torch.equal(weights, prior_weight(u_total, 0.5, "annealing"))
+    # the weighted loss is mean_r w(r) L(r) x lambda
+    outputs, losses, _ = one_step(full, 50, seed=3)
+    assert losses["normal_loss"] > 0 and torch.isfinite(torch.stack(list(losses.values()))).all()
+
+
+def test_uniform_schedule_with_caches_is_still_the_baseline(tiny_with_caches, tmp_path):
+    base = harness("casa-monosdf", tiny_with_caches, tmp_path)
+    full = harness("casa-sdf", tiny_with_caches, tmp_path, ["--pipeline.model.saua.schedule", "uniform",
+                                                            "--pipeline.model.caladt.lambda-h", "0.0"])
+    assert_identical(one_step(base, 3, seed=3), one_step(full, 3, seed=3))
+
+
+def test_angmf_signal_uses_u_sem(tiny_with_caches, tmp_path):
+    full = harness("casa-sdf", tiny_with_caches, tmp_path, ["--pipeline.model.caladt.signal", "angmf",
+                                                            "--pipeline.model.caladt.band-m", "10.0"])
+    outputs, losses, _ = one_step(full, 95, seed=0)
+    psi = outputs["sharpness"] / full.pipeline.model.field.deviation_network.get_variance()
+    assert (psi > 1.0).any() and torch.isfinite(losses["rgb_loss"])

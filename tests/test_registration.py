@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import os
+import re
 import subprocess
 import sys
 import textwrap
@@ -24,7 +25,7 @@ def ns_train_help():
 
 def test_ns_train_lists_casa_monosdf(ns_train_help):
     assert ns_train_help.returncode == 0, ns_train_help.stderr
-    assert "casa-monosdf" in ns_train_help.stdout
+    assert "casa-monosdf" in ns_train_help.stdout and "casa-sdf" in ns_train_help.stdout
     assert "nerfacto" in ns_train_help.stdout  # the other methods are still there
 
 
@@ -50,9 +51,22 @@ def test_entry_points_are_registered():
     methods = {ep.name: ep.value for ep in entry_points(group="nerfstudio.method_configs")}
     parsers = {ep.name: ep.value for ep in entry_points(group="nerfstudio.dataparser_configs")}
     assert methods["casa-monosdf"] == "casa_plugin.ns.method_configs:casa_monosdf"
+    assert methods["casa-sdf"] == "casa_plugin.ns.method_configs:casa_sdf"
     assert parsers["casa-data"] == "casa_plugin.ns.data:casa_dataparser"
     spec = entry_points(group="nerfstudio.method_configs")["casa-monosdf"].load()
     assert spec.config.method_name == "casa-monosdf"
+
+
+def test_casa_sdf_help_documents_caladt_and_saua():
+    out = _run([str(BIN / "ns-train"), "casa-sdf", "--help"])
+    assert out.returncode == 0, out.stderr
+    text = re.sub(r",\s+", ",", " ".join(out.stdout.replace("│", " ").split()))  # undo the help box's wrapping
+    for flag in ("--pipeline.model.caladt.lambda-h", "--pipeline.model.caladt.alpha-h", "--pipeline.model.caladt.tau-0",
+                 "--pipeline.model.caladt.tau-1", "--pipeline.model.caladt.signal {curvature,angmf,fixed}",
+                 "--pipeline.model.saua.schedule {annealing,uniform,static-threshold,inverse-uncertainty}",
+                 "--pipeline.model.saua.sources {both,sem,photo}", "--pipeline.datamanager.uncertainty {auto,on,off}"):
+        assert flag in text, flag
+    assert "lambda_base exp(-eta tau / (1 - U_total + eps))" in text
 
 
 def test_import_casa_plugin_is_light():

@@ -90,7 +90,11 @@ def test_missing_stale_or_elsewhere(scene, tmp_path):
     other = tmp_path / "scene"
     shutil.copytree(scene, other, ignore=shutil.ignore_patterns("casa_uncertainty"))
     with pytest.raises(UncertaintyCacheError, match=f"casa precompute --data {other}"):
-        make_dm(other)
+        make_dm(other, uncertainty="on")
+    # 'auto' (the default) without a cache: plain batches; a model that needs the maps raises
+    _, plain = make_dm(other).next_train(0)
+    assert "u_sem" not in plain and "u_photo" not in plain
+    assert "u_sem" not in make_dm(other, uncertainty="off").next_train(0)[1]
     # inference (mesh extraction, rendering) does not need the cache
     dm = make_dm(other, test_mode="inference")
     with pytest.raises(RuntimeError, match="not loaded"):
@@ -105,3 +109,5 @@ def test_missing_stale_or_elsewhere(scene, tmp_path):
     np.save(depth, np.load(depth) + 0.01)
     with pytest.raises(UncertaintyCacheError, match=r"stale: .*000004_depth.npy.*casa precompute --data"):
         make_dm(other, uncertainty_dir=tmp_path / "cache")
+    with pytest.raises(UncertaintyCacheError, match=r"stale"):  # 'auto' finds the cache, so it validates it
+        make_dm(other, uncertainty_dir=tmp_path / "cache", uncertainty="auto")

@@ -25,6 +25,7 @@ from casa_plugin.ns.data import CasaDataParserConfig
 from casa_plugin.ns.datamanager import CasaDataManagerConfig
 from casa_plugin.ns.casa_sdf import CasaSDFModelConfig
 from casa_plugin.ns.model import CasaMonoSDFModelConfig
+from casa_plugin.ns.uncertainty import CasaUncertaintyDataManagerConfig
 from casa_plugin.ns.schedulers import WarmupCosineSchedulerConfig
 
 #: the paper's schedule: warm-up to 5e-4 over 5k steps, cosine to 2.5e-5 (= 0.05 x 5e-4) at 240k
@@ -69,8 +70,16 @@ def monosdf_trainer_config(method_name: str = "casa-monosdf", model: Optional[Ca
 
 
 def casa_sdf_trainer_config(method_name: str = "casa-sdf") -> TrainerConfig:
-    """casa-sdf: the same recipe as the baseline, with the CASA-SDF model (CALADT + SAUA)."""
-    return monosdf_trainer_config(method_name, model=CasaSDFModelConfig(eval_num_rays_per_chunk=1024))
+    """casa-sdf: the same recipe as the baseline, with the CASA-SDF model (CALADT + SAUA) and the
+    uncertainty datamanager (SAUA's cached maps)."""
+    config = monosdf_trainer_config(method_name, model=CasaSDFModelConfig(eval_num_rays_per_chunk=1024))
+    base = config.pipeline.datamanager
+    config.pipeline.datamanager = CasaUncertaintyDataManagerConfig(
+        dataparser=base.dataparser,
+        train_num_rays_per_batch=base.train_num_rays_per_batch,
+        eval_num_rays_per_batch=base.eval_num_rays_per_batch,
+    )
+    return config
 
 
 #: method name -> factory of its default TrainerConfig (one place; the entry points use it too)

@@ -22,7 +22,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Dict, Iterator, Optional, Tuple, Type
+from typing import Dict, Iterator, Literal, Optional, Tuple, Type
 
 import torch
 from torch import Tensor
@@ -44,8 +44,18 @@ class CasaUncertaintyDataManager(CasaDataManager):
         super().__init__(config, device=device, test_mode=test_mode, world_size=world_size, local_rank=local_rank,
                          **kwargs)
         # inference (mesh extraction, rendering) samples no training batches: no cache needed
-        if test_mode != "inference":
+        if test_mode != "inference" and self._wants_maps():
             self._load_maps()
+
+    def _wants_maps(self) -> bool:
+        """'on': always (a missing cache is an error); 'off': never; 'auto': when the cache exists.
+        Without maps the batches are the plain casa datamanager's, and a model configuration that
+        needs them (SAUA schedules other than uniform, CALADT's angmf signal) raises an error that
+        names `casa precompute`."""
+        if self.config.uncertainty == "auto":
+            cache = self.config.uncertainty_dir or Path(self.config.dataparser.data) / "casa_uncertainty"
+            return (Path(cache) / "manifest.json").is_file()
+        return self.config.uncertainty == "on"
 
     # ------------------------------------------------------------------ loading
     def _load_maps(self) -> None:
@@ -92,6 +102,8 @@ class CasaUncertaintyDataManager(CasaDataManager):
         return {key: m[frame] for key, m in self._maps.items()}
 
     def _add_ray_maps(self, ray_bundle, batch: Dict, split: str) -> None:
+        if not self._maps:
+            return
         maps = self.lookup_rays(batch["indices"], split)
         batch.update(maps)
         if ray_bundle.metadata is None:
@@ -111,7 +123,8 @@ class CasaUncertaintyDataManager(CasaDataManager):
 
     def next_eval_image(self, step: int):
         camera, batch = super().next_eval_image(step)
-        batch.update(self.image_maps(batch["image_idx"], "eval"))
+        if self._maps:
+            batch.update(self.image_maps(batch["image_idx"], "eval"))
         return camera, batch
 
 
@@ -127,7 +140,8 @@ class _WithUncertainty:
 
     def __iter__(self) -> Iterator[Tuple[object, Dict]]:
         for camera, batch in self.loader:
-            batch.update(self.datamanager.image_maps(batch["image_idx"], "eval"))
+            if self.datamanager._maps:
+                batch.update(self.datamanager.image_maps(batch["image_idx"], "eval"))
             yield camera, batch
 
     def __getattr__(self, name):
@@ -143,3 +157,5 @@ class CasaUncertaintyDataManagerConfig(CasaDataManagerConfig):
     _target: Type = field(default_factory=lambda: CasaUncertaintyDataManager)
     uncertainty_dir: Optional[Path] = None
     """Folder of the SAUA cache written by `casa precompute --data DATA` (default: DATA/casa_uncertainty)."""
+    uncertainty: Literal["auto", "on", "off"] = "auto"
+    """Load the cached maps: 'auto' when the cache exists, 'on' always (missing = error), 'off' never."""
