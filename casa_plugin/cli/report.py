@@ -182,3 +182,32 @@ register_report("uncertainty", ReportKind(
 register_report("annealing", ReportKind(
     help="w_prior(tau) of Eq. saua for confident and uncertain pixels of the dataset (U_total percentiles)",
     add_arguments=_annealing_args, run=run_annealing))
+
+
+def _sharpness_args(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--load-config", required=True, type=Path, metavar="CONFIG", help="config.yml of a trained run")
+    p.add_argument("--output", "-o", type=Path, default=None, metavar="FIG",
+                   help="figure (.png; default: sharpness.png next to the config); .ply and .json are written beside it")
+    p.add_argument("--resolution", type=int, default=256, help="marching-cubes grid (default: %(default)s)")
+    p.add_argument("--device", default=None, help="cpu or cuda (default: cuda when available)")
+
+
+def run_sharpness(args: argparse.Namespace) -> int:
+    from casa_plugin.cli import CasaError
+    from casa_plugin.ns.checkpoint import CheckpointError
+    from casa_plugin.ns.sharpness_report import sharpness_report
+
+    output = args.output or args.load_config.parent / "sharpness.png"
+    try:
+        summary = sharpness_report(args.load_config, output, resolution=args.resolution, device=args.device)
+    except (CheckpointError, ValueError) as err:
+        raise CasaError(str(err)) from err
+    print(f"casa report: sharpness s(x) in [{summary['s_min']:.2f}, {summary['s_max']:.2f}] (inv_s = "
+          f"{summary['inv_s']:.2f}, max Psi_H = {summary['psi_max']:.3f}) on {summary['num_vertices']} vertices -> "
+          f"{summary['png']}, {summary['ply']} (metric GT frame)")
+    return 0
+
+
+register_report("sharpness", ReportKind(
+    help="the extracted mesh coloured by the NeuS sharpness s(x) = inv_s * Psi_H (the paper's sharpness figure)",
+    add_arguments=_sharpness_args, run=run_sharpness))
