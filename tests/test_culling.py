@@ -163,3 +163,32 @@ def test_load_views_puts_sensor_depth_on_the_metric_gt(tiny_dataset):
         pts = backproject(vw.load_depth(), vw.intrinsics, vw.cam_to_world)
         d = nearest_distances(pts, gt_pts)
         assert np.median(d) < 0.01, np.median(d)
+
+
+def test_casa_eval_cli_culling_modes(tiny_dataset, tmp_path):
+    from casa_plugin.cli import main
+
+    gt = str(tiny_dataset / "gt_mesh.ply")
+    base = ["eval", "--mesh", gt, "--gt", gt, "--data", str(tiny_dataset), "--protocol", "scannet"]
+    results = {}
+    for mode, extra in (("frustum", []), ("frustum-depth", ["--depth-tolerance", "0.05"]),
+                        ("refuse", ["--tsdf-voxel", "0.03", "--tsdf-trunc", "0.09"])):
+        out = tmp_path / f"{mode}.json"
+        assert main(base + ["--cull", mode, *extra, "--output", str(out)]) == 0
+        results[mode] = json.loads(out.read_text())
+        assert results[mode]["culling"]["mode"] == mode and results[mode]["parameters"]["cull"] == mode
+    fr, fd, rf = results["frustum"], results["frustum-depth"], results["refuse"]
+    # the depth test removes at least what the frustum test removes (hidden faces on top)
+    assert fd["culling"]["faces_after"] < fr["culling"]["faces_after"] < fr["culling"]["faces_before"]
+    # a culled GT is a subset of the GT: precision 1; what was culled lowers the recall
+    assert fr["metrics"]["prec"] == 1.0 and fd["metrics"]["prec"] == 1.0
+    assert fd["metrics"]["recall"] <= fr["metrics"]["recall"] < 1.0
+    # refusion re-meshes at the voxel: what it keeps lies on the GT, within about a voxel
+    assert rf["culling"]["voxel"] == 0.03 and rf["culling"]["tsdf_blocks"] > 0
+    assert rf["metrics"]["acc"] < 0.03 and rf["metrics"]["prec"] > 0.95
+    # --cull-gt culls the GT the same way: a culled GT against itself is perfect again
+    out = tmp_path / "both.json"
+    assert main(base + ["--cull", "frustum", "--cull-gt", "--output", str(out)]) == 0
+    both = json.loads(out.read_text())
+    assert both["culling_gt"]["faces_after"] == fr["culling"]["faces_after"]
+    assert both["metrics"]["fscore"] == 1.0

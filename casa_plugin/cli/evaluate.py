@@ -47,6 +47,9 @@ def add_parser(subparsers) -> None:
     p.add_argument("--tsdf-voxel", type=float, default=0.01, help="refuse: voxel, m (default: %(default)s)")
     p.add_argument("--tsdf-trunc", type=float, default=0.03, help="refuse: truncation, m (default: %(default)s)")
     p.add_argument("--tsdf-depth-trunc", type=float, default=5.0, help="refuse: max depth, m (default: %(default)s)")
+    p.add_argument("--tsdf-depth-read", choices=["bilinear", "nearest"], default="bilinear",
+                   help="refuse: depth read per grid point; nearest = the reference's rule, bilinear (default) "
+                        "avoids staircases when pixels are larger than voxels")
     p.add_argument("--render-scale", type=float, default=1.0,
                    help="refuse: render depth at this multiple of the training resolution (default: %(default)s)")
     p.add_argument("--downsample", type=float, default=0.02, help="scannet: vertex voxel size, m (default: %(default)s)")
@@ -136,7 +139,8 @@ def run(args) -> int:
     if cull == "refuse" and args.render_scale != 1.0:
         render_views, _ = culling.load_views(args.data, scale=args.render_scale)
     cull_kwargs = dict(depth_tolerance=args.depth_tolerance, voxel=args.tsdf_voxel, trunc=args.tsdf_trunc,
-                       depth_trunc=args.tsdf_depth_trunc, render_views=render_views)
+                       depth_trunc=args.tsdf_depth_trunc, render_views=render_views,
+                       interpolation=args.tsdf_depth_read)
     try:
         pred_v, pred_f, cull_stats = cull_mesh(pred_v, pred_f, views, cull, **cull_kwargs)
         gt_cull_stats = None

@@ -215,7 +215,7 @@ def markdown_row(name: str, metrics: Dict) -> Tuple[str, str]:
 
 def cull_mesh(vertices: np.ndarray, faces: np.ndarray, views, mode: str, depth_tolerance: float = 0.05,
               voxel: float = 0.01, trunc: float = 0.03, depth_trunc: float = 5.0,
-              render_views=None) -> Tuple[np.ndarray, np.ndarray, Dict]:
+              render_views=None, interpolation: str = "bilinear") -> Tuple[np.ndarray, np.ndarray, Dict]:
     """Apply a culling rule ('none', 'frustum', 'frustum-depth', 'refuse'; see ``core.culling``).
 
     ``render_views`` (refuse only): the views to render into (e.g. at a finer resolution);
@@ -236,8 +236,8 @@ def cull_mesh(vertices: np.ndarray, faces: np.ndarray, views, mode: str, depth_t
         stats["depth_tolerance"] = depth_tolerance
     elif mode == "refuse":
         v, f, stats = culling.refuse(vertices, faces, render_views or views, voxel=voxel, trunc=trunc,
-                                     depth_trunc=depth_trunc)
-        stats.update({"voxel": voxel, "trunc": trunc, "depth_trunc": depth_trunc})
+                                     depth_trunc=depth_trunc, interpolation=interpolation)
+        stats.update({"voxel": voxel, "trunc": trunc, "depth_trunc": depth_trunc, "depth_read": interpolation})
     else:
         raise ValueError(f"unknown culling mode {mode!r}")
     stats["mode"] = mode
