@@ -22,6 +22,7 @@ SUBCOMMANDS = [
     "casa_plugin.cli.evaluate",
     "casa_plugin.cli.regions",
     "casa_plugin.cli.report",
+    "casa_plugin.cli.ablate",
     "casa_plugin.cli.demo",
 ]
 

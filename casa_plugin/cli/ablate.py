@@ -1,0 +1,62 @@
+"""``casa ablate``: reproduce the paper's ablation tables (rows are flag sets in configs/ablation/).
+
+    casa ablate --list
+    casa ablate --table components --data DIR [--recipe cpu] [--max-num-iterations N] [--seeds 0,1] --output OUT
+
+Each row x seed: ``casa train`` (subprocess), ``casa extract-mesh``, ``casa eval`` (ScanNet protocol,
+frustum-depth culling, region-aware F-scores). Writes OUT/<table>.md and .csv (mean ± std over
+seeds, the commands, the machine). Rerunning skips finished rows; failed rows are retried and
+reported as failed if they fail again. SAUA rows need the uncertainty caches: made here with
+`casa precompute --kappa synthetic` for `casa synth` data, otherwise run `casa precompute` first.
+"""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+
+def add_parser(subparsers) -> None:
+    p = subparsers.add_parser("ablate", help="reproduce the paper's ablation tables (configs/ablation/)",
+                              description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--list", action="store_true", help="print every table's rows and their flags, then exit")
+    p.add_argument("--table", default="all", help="components, schedules, sources, signal or all (default: all)")
+    p.add_argument("--data", type=Path, help="dataset (sdfstudio layout with gt_mesh.ply)")
+    p.add_argument("--recipe", default="cpu", help="training recipe from configs/ (default: %(default)s)")
+    p.add_argument("--max-num-iterations", type=int, default=None, help="override the recipe's iterations")
+    p.add_argument("--seeds", default="0", help="comma-separated seeds (default: %(default)s)")
+    p.add_argument("--resolution", type=int, default=256, help="marching-cubes grid (default: %(default)s)")
+    p.add_argument("--output", type=Path, default=Path("ablation"), help="output folder (default: %(default)s)")
+    p.set_defaults(func=run)
+
+
+def run(args) -> int:
+    from casa_plugin.ablation import TABLES, load_table, run_tables
+    from casa_plugin.cli import CasaError
+
+    names = list(TABLES) if args.table == "all" else [args.table]
+    for name in names:
+        if name not in TABLES:
+            raise CasaError(f"unknown table '{name}'; available: {', '.join(TABLES)} or all")
+    if args.list:
+        for name in names:
+            table = load_table(name)
+            print(f"{name}: {table['caption']}")
+            for row in table["rows"]:
+                print(f"    {row['name']:18s} ns-train {row['method']} {' '.join(row['argv'])}")
+        return 0
+    if args.data is None or not (args.data / "meta_data.json").is_file() or not (args.data / "gt_mesh.ply").is_file():
+        raise CasaError(f"--data must be a dataset with meta_data.json and gt_mesh.ply (got {args.data}); "
+                        "make one with `casa synth --output DIR --preset room`")
+    try:
+        seeds = [int(s) for s in args.seeds.split(",") if s.strip()]
+    except ValueError as err:
+        raise CasaError(f"--seeds must be comma-separated integers, got '{args.seeds}'") from err
+    try:
+        written = run_tables(names, args.data, args.output, args.recipe, args.max_num_iterations, seeds,
+                             args.resolution)
+    except RuntimeError as err:
+        raise CasaError(str(err)) from err
+    for path in written:
+        print(f"casa ablate: wrote {path} and {path.with_suffix('.csv')}")
+    return 0

@@ -1,0 +1,95 @@
+"""The ablation tables: row definitions match the paper's tables, and `casa ablate --table all`
+runs every row on `tiny` and writes well-formed tables (resumable)."""
+
+from __future__ import annotations
+
+import csv
+import shutil
+
+import pytest
+
+from casa_plugin.ablation import TABLES, load_table
+
+
+def flags(table, row):
+    return next(r for r in load_table(table)["rows"] if r["name"] == row)["flags"]
+
+
+def test_components_rows_match_the_paper():
+    rows = [r["name"] for r in load_table("components")["rows"]]
+    assert rows == ["Baseline", "+SAUA", "+CALADT", "Full"]
+    # Baseline: static binary prior filtering + global sharpness (the paper's description of MonoSDF)
+    assert flags("components", "Baseline") == {"pipeline.model.saua.schedule": "static-threshold",
+                                               "pipeline.model.caladt.lambda-h": 0.0}
+    assert flags("components", "+SAUA")["pipeline.model.saua.schedule"] == "annealing"
+    assert flags("components", "+SAUA")["pipeline.model.caladt.lambda-h"] == 0.0
+    assert flags("components", "+CALADT")["pipeline.model.saua.schedule"] == "static-threshold"
+    assert flags("components", "+CALADT")["pipeline.model.caladt.lambda-h"] == 1.0
+    full = flags("components", "Full")
+    assert full["pipeline.model.saua.schedule"] == "annealing" and full["pipeline.model.caladt.signal"] == "curvature"
+
+
+def test_saua_tables_are_saua_only():
+    schedules = {r["name"]: r["flags"] for r in load_table("schedules")["rows"]}
+    assert [f["pipeline.model.saua.schedule"] for f in schedules.values()] == [
+        "uniform", "static-threshold", "inverse-uncertainty", "annealing"]
+    sources = {r["name"]: r["flags"] for r in load_table("sources")["rows"]}
+    assert [f["pipeline.model.saua.sources"] for f in sources.values()] == ["sem", "photo", "both"]
+    for f in list(schedules.values()) + list(sources.values()):
+        assert f["pipeline.model.caladt.lambda-h"] == 0.0  # "under the SAUA-only setting"
+    assert all(f["pipeline.model.saua.schedule"] == "annealing" for f in sources.values())
+
+
+def test_signal_rows():
+    signal = {r["name"]: r["flags"] for r in load_table("signal")["rows"]}
+    assert [f["pipeline.model.caladt.signal"] for f in signal.values()] == ["fixed", "angmf", "curvature"]
+    assert load_table("signal")["columns"] == ["acc", "comp", "prec", "recall", "fscore"]
+
+
+def test_every_row_parses_as_a_config():
+    from casa_plugin.cli.train import build_config, trainer_argv
+
+    for name in TABLES:
+        for row in load_table(name)["rows"]:
+            config = build_config(row["method"], trainer_argv(row["method"], "cpu", None, "outputs", None, "t",
+                                                              row["argv"]))
+            model = config.pipeline.model
+            for key, value in row["flags"].items():
+                obj = config
+                for part in key.split(".")[:-1]:
+                    obj = getattr(obj, part.replace("-", "_"))
+                assert getattr(obj, key.split(".")[-1].replace("-", "_")) == value, (name, row["name"], key)
+            assert model.saua.schedule in ("uniform", "static-threshold", "inverse-uncertainty", "annealing")
+
+
+@pytest.mark.slow
+def test_ablate_all_on_tiny(tiny_dataset, tmp_path):
+    from casa_plugin.cli import main as casa_main
+
+    data = tmp_path / "scene"
+    shutil.copytree(tiny_dataset, data)
+    out = tmp_path / "ablation"
+    argv = ["ablate", "--table", "all", "--data", str(data), "--max-num-iterations", "2", "--resolution", "24",
+            "--output", str(out)]
+    assert casa_main(argv) == 0
+    for name in TABLES:
+        table = load_table(name)
+        md = (out / f"{name}.md").read_text()
+        lines = [l for l in md.splitlines() if l.startswith("| ")]
+        assert len(lines) == 1 + len(table["rows"])  # header + one line per row
+        with (out / f"{name}.csv").open() as handle:
+            records = list(csv.DictReader(handle))
+        assert [r["row"] for r in records] == [r["name"] for r in table["rows"]]
+        for record in records:
+            if record["state"] == "finished":
+                assert 0.0 <= float(record["fscore"]) <= 1.0
+        assert "casa train" in md or "casa_plugin.cli train" in md
+    # every row of every table ran: finished, or reported as failed with its stage
+    statuses = list((out / "runs").glob("*/*/seed0/status.json"))
+    assert len(statuses) == sum(len(load_table(n)["rows"]) for n in TABLES)
+    # resumable: a second call skips finished rows (no new log lines for them)
+    finished = [p for p in statuses if '"finished"' in p.read_text()]
+    assert finished, "no row finished"
+    before = {p: (p.parent / "log.txt").stat().st_mtime for p in finished}
+    assert casa_main(argv) == 0
+    assert all((p.parent / "log.txt").stat().st_mtime == before[p] for p in finished)
