@@ -118,6 +118,10 @@ def main() -> int:
     parser.add_argument("--vertices", type=int, default=1_000_000)
     parser.add_argument("--skip-refuse", action="store_true")
     parser.add_argument("--dense-512", action="store_true", help="also time dense extraction at 512^3 (minutes)")
+    parser.add_argument("--extract-threads", type=int, default=1,
+                        help="torch threads for the extraction timings (default 1: on 2 cores shared with other "
+                             "jobs, 2 OpenMP threads make the SDF's small element-wise ops 10-20x slower and the "
+                             "figures meaningless)")
     args = parser.parse_args()
     print(f"machine: {machine()}")
     results = {}
@@ -145,6 +149,8 @@ def main() -> int:
             print(f"casa eval --protocol scannet --cull refuse (room, {c['num_views']} views of 160x120, voxel "
                   f"{c['voxel']} m): {wall:.1f} s wall (refusion {res['timings']['cull_s']} s, "
                   f"{c['tsdf_blocks']} blocks, {c['faces_after']} faces after)")
+    torch.set_num_threads(args.extract_threads)
+    print(f"extraction timings with {torch.get_num_threads()} torch thread(s)")
     for res_, levels in ((256, 1), (256, 4), (512, 4)) + (((512, 1),) if args.dense_512 else ()):
         wall, stats, nv, nf = time_extract(res_, levels)
         kind = "dense" if levels == 1 else f"coarse-to-fine ({levels} levels)"

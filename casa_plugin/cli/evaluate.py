@@ -158,8 +158,8 @@ def run(args) -> int:
     if args.regions is not None:
         try:
             fit = json.loads(args.regions.read_text())
-            thresholds = fit["thresholds"]
-        except (OSError, json.JSONDecodeError, KeyError) as err:
+            thresholds = {key: float(fit["thresholds"][key]) for key in ("planar_max", "high_frequency_min")}
+        except (OSError, json.JSONDecodeError, KeyError, TypeError, ValueError) as err:
             raise CasaError(f"--regions {args.regions}: not a `casa regions fit` output ({err})") from err
 
     t0 = time.time()
