@@ -3,8 +3,8 @@
 1. ``casa synth --preset room`` at a CPU-sized resolution (ground truth included);
 2. ``casa train --recipe cpu`` of ``casa-monosdf`` (about 10-15 minutes on 2 cores);
 3. ``casa extract-mesh`` in the metric GT frame;
-4. a report (``report.md`` / ``report.json``): Acc, Comp, Prec, Recall, F-score at 5 cm on
-   surface samples of the mesh and the GT, plus the training figures.
+4. ``casa eval`` (ScanNet protocol, frustum-depth culling, region-aware F-scores, error maps) and a
+   report (``report.md`` / ``report.json``): Acc, Comp, Prec, Recall, F-score at 5 cm, timings.
 Everything lands in one folder (``--output``, default ``demo_output``).
 """
 
@@ -34,13 +34,9 @@ def _stage(text: str) -> None:
 
 
 def run(args) -> int:
-    import numpy as np
-    import trimesh
-
     from casa_plugin.cli import CasaError
     from casa_plugin.cli.extract_mesh import extract_run_mesh
     from casa_plugin.cli.train import build_config, trainer_argv
-    from casa_plugin.core.metrics import precision_recall_fscore, sample_surface
     from casa_plugin.ns.checkpoint import load_run
     from casa_plugin.synth import generate_dataset
 
@@ -90,27 +86,42 @@ def run(args) -> int:
     mesh.export(mesh_path)
     timings["mesh_s"] = round(time.time() - t0, 1)
 
-    _stage("4/4 evaluating against the ground-truth mesh")
-    gt = trimesh.load(data / "gt_mesh.ply", process=False)
+    _stage("4/4 evaluating against the ground-truth mesh (casa eval, ScanNet protocol)")
+    from casa_plugin.cli import main as casa_main
+
     if len(mesh.faces) == 0:
         raise CasaError("the extracted mesh is empty: training failed to form a surface")
-    pred_pts = sample_surface(np.asarray(mesh.vertices), np.asarray(mesh.faces), 200_000, seed=0)
-    gt_pts = sample_surface(np.asarray(gt.vertices), np.asarray(gt.faces), 200_000, seed=1)
-    metrics = precision_recall_fscore(pred_pts, gt_pts, threshold=0.05)
+    t0 = time.time()
+    thresholds = out / "region_thresholds.json"
+    if casa_main(["regions", "fit", "--gt", str(data / "gt_mesh.ply"), "--output", str(thresholds)]) != 0:
+        raise CasaError("casa regions fit failed")
+    metrics_path = out / "metrics.json"
+    if casa_main(["eval", "--mesh", str(mesh_path), "--gt", str(data / "gt_mesh.ply"), "--data", str(data),
+                  "--protocol", "scannet", "--cull", "frustum-depth", "--regions", str(thresholds),
+                  "--error-map", str(out / "error_map"), "--name", "casa-monosdf (cpu recipe)",
+                  "--output", str(metrics_path)]) != 0:
+        raise CasaError("casa eval failed")
+    timings["eval_s"] = round(time.time() - t0, 1)
+    evaluation = json.loads(metrics_path.read_text())
+    m = evaluation["metrics"]
+    regions = evaluation.get("regions", {})
     report = {
         "scene": str(data), "config": str(config_path), "mesh": str(mesh_path), "frame": "metric GT frame",
-        "step": loaded.step, "metrics_5cm": metrics,
-        "protocol": "200k area-weighted surface samples per mesh (seeds 0/1), no culling; "
-                    "the ScanNet/Replica protocols come with `casa eval`",
+        "step": loaded.step, "metrics_5cm": m, "regions": regions,
+        "protocol": "casa eval --protocol scannet --cull frustum-depth (mesh vertices, 2 cm down-sampling, 5 cm)",
         "timings": timings, "machine": {"platform": platform.platform(), "processor": platform.processor()},
     }
     (out / "report.json").write_text(json.dumps(report, indent=2))
-    m = metrics
     table = ("| Acc (m) | Comp (m) | Prec | Recall | F-score |\n|---|---|---|---|---|\n"
              f"| {m['acc']:.4f} | {m['comp']:.4f} | {m['prec']:.3f} | {m['recall']:.3f} | {m['fscore']:.3f} |\n")
+    region_lines = "".join(
+        f"- {name}: F-score {r['fscore']:.3f} ({100 * r['area_fraction']:.0f}% of the GT area)\n"
+        for name, r in regions.items() if r.get("fscore") is not None)
     (out / "report.md").write_text(
         f"# casa demo\n\nScene `{data.name}`, casa-monosdf, cpu recipe, step {loaded.step}; mesh `{mesh_path.name}` "
-        f"(metric GT frame, {args.resolution}^3).\n\n{table}\n{report['protocol']}.\n\nTimings (s): {timings}\n")
+        f"(metric GT frame, {args.resolution}^3).\n\n{table}\nRegions (GT curvature partition):\n{region_lines}\n"
+        f"{report['protocol']}. Error maps in `error_map/`.\n\nTimings (s): {timings}\n")
     print(table)
+    print(region_lines)
     print(f"casa demo: all outputs in {out.resolve()} (report.md, report.json, mesh.ply, runs/)")
     return 0

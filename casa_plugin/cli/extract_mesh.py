@@ -23,13 +23,16 @@ def add_parser(subparsers) -> None:
     p.add_argument("--resolution", type=int, default=512, help="grid points per axis (default: %(default)s)")
     p.add_argument("--output", type=Path, required=True, help="output mesh (.ply)")
     p.add_argument("--block", type=int, default=64, help="cells per block edge; memory knob (default: %(default)s)")
+    p.add_argument("--levels", type=int, default=4,
+                   help="coarse-to-fine pyramid levels; 1 = dense grid (default: %(default)s)")
     p.add_argument("--device", default=None, help="cpu or cuda (default: cuda when available)")
     p.add_argument("--frame", choices=["gt", "field"], default="gt",
                    help="gt = metric ground-truth frame (default); field = the normalised frame of the SDF")
     p.set_defaults(func=run)
 
 
-def extract_run_mesh(run, resolution: int, block: int = 64, frame: str = "gt", verbose: bool = True):
+def extract_run_mesh(run, resolution: int, block: int = 64, frame: str = "gt", verbose: bool = True,
+                     levels: int = 4, stats=None):
     """Mesh (trimesh.Trimesh) of a loaded run's SDF over its scene box, in ``frame``."""
     import trimesh
 
@@ -50,7 +53,7 @@ def extract_run_mesh(run, resolution: int, block: int = 64, frame: str = "gt", v
         return model.field.forward_geonetwork(points)[:, 0]
 
     vertices, faces = extract_mesh(sdf_fn, aabb[0], aabb[1], resolution, block=block, device=device,
-                                   progress=progress)
+                                   progress=progress, levels=levels, stats=stats)
     if frame == "gt":
         vertices = apply_transform(run.field_to_gt, vertices)
     return trimesh.Trimesh(vertices, faces, process=False)
@@ -70,7 +73,9 @@ def run(args) -> int:
     if not loaded.finished:
         print("casa extract-mesh: WARNING: training had not finished at this checkpoint")
     start = time.time()
-    mesh = extract_run_mesh(loaded, args.resolution, block=args.block, frame=args.frame)
+    query_stats: dict = {}
+    mesh = extract_run_mesh(loaded, args.resolution, block=args.block, frame=args.frame, levels=args.levels,
+                            stats=query_stats)
     if len(mesh.faces) == 0:
         raise CasaError("the zero level set does not cross the scene box: nothing to write "
                         "(is the run trained? try a later checkpoint)")
@@ -83,7 +88,8 @@ def run(args) -> int:
             "resolution": args.resolution, "checkpoint": str(loaded.checkpoint), "step": loaded.step,
             "max_num_iterations": loaded.max_num_iterations, "training_finished": loaded.finished,
             "num_vertices": int(len(mesh.vertices)), "num_faces": int(len(mesh.faces)),
-            "field_to_gt": loaded.field_to_gt.tolist(), "seconds": round(time.time() - start, 2)}
+            "field_to_gt": loaded.field_to_gt.tolist(), "seconds": round(time.time() - start, 2),
+            "levels": args.levels, "sdf_queries": query_stats}
     args.output.with_suffix(".json").write_text(json.dumps(info, indent=2))
     print(f"casa extract-mesh: wrote {args.output} ({len(mesh.vertices)} vertices, {len(mesh.faces)} faces) "
           f"in the {frame_text}")
