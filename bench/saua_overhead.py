@@ -1,0 +1,80 @@
+"""SAUA's online cost: casa-sdf with SAUA annealing (lambda_H = 0) vs casa-monosdf, identical config.
+
+    .venv/bin/python bench/saua_overhead.py [--data DIR] [--iters 20] [--warmup 3] [--configs cpu]
+
+Both are built in ONE process and stepped alternately on the same batches (same seeds); the
+ratio is of the medians of >= 20 iterations after warm-up. The uncertainty maps are looked up
+per ray from the caches (made with `casa precompute --kappa synthetic` when missing). The last
+line is ``time_ratio=X``. Goal: <= 1.01.
+"""
+
+from __future__ import annotations
+
+import argparse
+import statistics
+import sys
+import tempfile
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from caladt_overhead import timed_step  # noqa: E402
+from iteration_cost import CONFIGS, machine  # noqa: E402
+
+
+def build(method: str, config_name: str, data: Path, device: str):
+    from casa_plugin.cli.train import build_config, trainer_argv
+    from casa_plugin.ns.harness import Harness
+
+    recipe, flags = CONFIGS[config_name]
+    if method == "casa-sdf":  # isolate SAUA: CALADT off
+        flags = flags + ["--pipeline.model.saua.schedule", "annealing", "--pipeline.model.caladt.lambda-h", "0.0",
+                         "--pipeline.datamanager.uncertainty", "on"]
+    argv = trainer_argv(method, recipe, data, Path(tempfile.mkdtemp()), "bench", method,
+                        flags + ["--machine.device-type", device])
+    return Harness(build_config(method, argv), device=device, seed=0)
+
+
+def main() -> int:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--data", type=Path)
+    parser.add_argument("--iters", type=int, default=20)
+    parser.add_argument("--warmup", type=int, default=3)
+    parser.add_argument("--device", default=None)
+    parser.add_argument("--configs", default="cpu")
+    args = parser.parse_args()
+    if args.iters < 20:
+        parser.error("--iters must be >= 20")
+    import torch
+
+    from casa_plugin.ablation import ensure_uncertainty
+
+    device = args.device or ("cuda" if torch.cuda.is_available() else "cpu")
+    data = args.data
+    if data is None:
+        from casa_plugin.synth import generate_dataset
+
+        data = Path(tempfile.mkdtemp()) / "room"
+        generate_dataset(data, preset="room", seed=0, verbose=False)
+    ensure_uncertainty(data, Path(tempfile.mkdtemp()) / "precompute_log.txt")
+    print(f"machine: {machine()}  device: {device}")
+    line = ""
+    for name in args.configs.split(","):
+        base, full = build("casa-monosdf", name, data, device), build("casa-sdf", name, data, device)
+        times = {"base": [], "full": []}
+        for step in range(1, args.warmup + args.iters + 1):
+            for key, harness in (("base", base), ("full", full)):
+                t = timed_step(harness, step, device)
+                if step > args.warmup:
+                    times[key].append(t)
+        assert getattr(full.pipeline.model, "last_prior_weights", None) is not None  # SAUA really ran
+        med = {k: statistics.median(v) for k, v in times.items()}
+        ratio = med["full"] / med["base"]
+        print(f"{name:14s} base {med['base']:.3f} s/it  SAUA {med['full']:.3f} s/it  time x{ratio:.3f}  "
+              f"({args.iters} interleaved iterations after {args.warmup} warm-up)", flush=True)
+        line = f"time_ratio={ratio:.3f}"
+    print(line)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
