@@ -23,7 +23,8 @@ import time
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from iteration_cost import CONFIGS, machine, rss_mb  # noqa: E402
+from benchutil import machine, rss_mb  # noqa: E402
+from iteration_cost import CONFIGS  # noqa: E402
 
 
 def build(method: str, config_name: str, data: Path, device: str, extra=()):

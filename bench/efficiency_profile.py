@@ -27,7 +27,7 @@ import time
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from iteration_cost import machine, rss_mb  # noqa: E402
+from benchutil import machine, rss_mb  # noqa: E402
 
 
 def variant_harness(row: dict, data: Path, device: str, recipe: str = "cpu", extra=()):

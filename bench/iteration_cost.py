@@ -26,15 +26,13 @@ import tempfile
 import time
 from pathlib import Path
 
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from benchutil import machine, rss_mb  # noqa: E402
+
 CONFIGS = {
     "cpu": ("cpu", []),
     "paper-128rays": ("paper", ["--pipeline.datamanager.train-num-rays-per-batch", "128"]),
 }
-
-
-def rss_mb() -> float:
-    with open("/proc/self/statm") as handle:
-        return int(handle.read().split()[1]) * os.sysconf("SC_PAGE_SIZE") / 2**20
 
 
 def measure(name: str, data: str, iters: int, warmup: int, device: str) -> dict:
@@ -74,18 +72,6 @@ def measure(name: str, data: str, iters: int, warmup: int, device: str) -> dict:
         result["peak_mem_mb"] = peak_rss - rss_setup
         result["peak_rss_mb"] = peak_rss
     return result
-
-
-def machine() -> str:
-    cpu = platform.processor()
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                cpu = line.split(":", 1)[1].strip()
-                break
-    except OSError:
-        pass
-    return f"{platform.node()} | {cpu} | {os.cpu_count()} cores | {platform.platform()}"
 
 
 def main() -> int:

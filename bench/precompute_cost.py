@@ -33,21 +33,8 @@ import tempfile
 import time
 from pathlib import Path
 
-
-def machine() -> str:
-    model = "unknown CPU"
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                model = line.split(":", 1)[1].strip()
-                break
-    except OSError:
-        pass
-    import torch
-
-    gpu = torch.cuda.get_device_name(0) if torch.cuda.is_available() else "no GPU"
-    return (f"{platform.node()}: {model}, {os.cpu_count()} cores, {gpu}, torch {torch.__version__}, "
-            f"load average {os.getloadavg()[0]:.2f}")
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from benchutil import machine  # noqa: E402
 
 
 def eight_sources(pairs, frames, i, k=8):

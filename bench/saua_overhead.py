@@ -18,7 +18,8 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from caladt_overhead import timed_step  # noqa: E402
-from iteration_cost import CONFIGS, machine  # noqa: E402
+from benchutil import machine  # noqa: E402
+from iteration_cost import CONFIGS  # noqa: E402
 
 
 def build(method: str, config_name: str, data: Path, device: str):

@@ -46,16 +46,7 @@ def precision_recall_fscore(pred_points: np.ndarray, gt_points: np.ndarray, thre
 
 def sample_surface(vertices: np.ndarray, faces: np.ndarray, count: int, seed: int = 0) -> np.ndarray:
     """``count`` points uniformly on a triangle mesh's surface (area-weighted), reproducible by ``seed``."""
-    rng = np.random.default_rng(seed)
-    tri = vertices[faces]
-    areas = 0.5 * np.linalg.norm(np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]), axis=1)
-    if areas.sum() <= 0:
-        raise ValueError("mesh has zero surface area")
-    idx = rng.choice(len(faces), size=count, p=areas / areas.sum())
-    r1, r2 = rng.random(count), rng.random(count)
-    s = np.sqrt(r1)
-    w = np.stack([1 - s, s * (1 - r2), s * r2], axis=1)
-    return np.einsum("nk,nkd->nd", w, tri[idx])
+    return sample_surface_with_normals(vertices, faces, count, seed)[0]
 
 
 def distance_metrics(d_pred: np.ndarray, d_gt: np.ndarray, threshold: float = 0.05) -> Dict[str, float]:
