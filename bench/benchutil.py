@@ -29,3 +29,16 @@ def rss_mb() -> float:
     """Current resident set size of this process in MiB (Linux)."""
     with open("/proc/self/statm") as handle:
         return int(handle.read().split()[1]) * os.sysconf("SC_PAGE_SIZE") / 2**20
+
+
+def room_data(data=None) -> Path:
+    """``data``, or (when None) the synthetic `room` scene (seed 0) generated into a temporary folder."""
+    import tempfile
+
+    if data is not None:
+        return Path(data)
+    from casa_plugin.synth import generate_dataset
+
+    root = Path(tempfile.mkdtemp()) / "room"
+    generate_dataset(root, preset="room", seed=0, verbose=False)
+    return root

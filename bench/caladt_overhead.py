@@ -23,7 +23,7 @@ import time
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from benchutil import machine, rss_mb  # noqa: E402
+from benchutil import machine, room_data, rss_mb  # noqa: E402
 from iteration_cost import CONFIGS  # noqa: E402
 
 
@@ -107,12 +107,7 @@ def main() -> int:
         return 0
     if args.iters < 20:
         parser.error("--iters must be >= 20")
-    data = args.data
-    if data is None:
-        from casa_plugin.synth import generate_dataset
-
-        data = Path(tempfile.mkdtemp()) / "room"
-        generate_dataset(data, preset="room", seed=0, verbose=False)
+    data = room_data(args.data)
     print(f"machine: {machine()}  device: {device}" + (f" ({torch.cuda.get_device_name()})" if device == "cuda" else ""))
     line = ""
     for name in args.configs.split(","):

@@ -27,7 +27,7 @@ import time
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from benchutil import machine, rss_mb  # noqa: E402
+from benchutil import machine, room_data, rss_mb  # noqa: E402
 
 CONFIGS = {
     "cpu": ("cpu", []),
@@ -90,12 +90,7 @@ def main() -> int:
         return 0
     if args.iters < 10:
         parser.error("--iters must be >= 10 (median of at least 10 iterations)")
-    data = args.data
-    if data is None:
-        from casa_plugin.synth import generate_dataset
-
-        data = Path(tempfile.mkdtemp()) / "room"
-        generate_dataset(data, preset="room", seed=0)
+    data = room_data(args.data)
     print(f"machine: {machine()}  device: {device}")
     results = []
     for name in args.configs.split(","):

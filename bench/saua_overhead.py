@@ -18,7 +18,7 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from caladt_overhead import timed_step  # noqa: E402
-from benchutil import machine  # noqa: E402
+from benchutil import machine, room_data  # noqa: E402
 from iteration_cost import CONFIGS  # noqa: E402
 
 
@@ -50,12 +50,7 @@ def main() -> int:
     from casa_plugin.ablation import ensure_uncertainty
 
     device = args.device or ("cuda" if torch.cuda.is_available() else "cpu")
-    data = args.data
-    if data is None:
-        from casa_plugin.synth import generate_dataset
-
-        data = Path(tempfile.mkdtemp()) / "room"
-        generate_dataset(data, preset="room", seed=0, verbose=False)
+    data = room_data(args.data)
     ensure_uncertainty(data, Path(tempfile.mkdtemp()) / "precompute_log.txt")
     print(f"machine: {machine()}  device: {device}")
     line = ""
