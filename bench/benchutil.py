@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import os
 import platform
+import time
 from pathlib import Path
 
 
@@ -42,3 +43,19 @@ def room_data(data=None) -> Path:
     root = Path(tempfile.mkdtemp()) / "room"
     generate_dataset(root, preset="room", seed=0, verbose=False)
     return root
+
+
+def timed_step(harness, step: int, device: str) -> float:
+    """Seconds of one harness training step, seeded by ``step`` (same batches across methods), CUDA-synchronised."""
+    import torch
+
+    from casa_plugin.ns.harness import seed_everything
+
+    seed_everything(step)
+    if device == "cuda":
+        torch.cuda.synchronize()
+    start = time.perf_counter()
+    harness.step(step)
+    if device == "cuda":
+        torch.cuda.synchronize()
+    return time.perf_counter() - start

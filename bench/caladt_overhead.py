@@ -23,7 +23,7 @@ import time
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from benchutil import machine, room_data, rss_mb  # noqa: E402
+from benchutil import machine, room_data, rss_mb, timed_step  # noqa: E402
 from iteration_cost import CONFIGS  # noqa: E402
 
 
@@ -40,21 +40,6 @@ def build(method: str, config_name: str, data: Path, device: str, extra=()):
     if method == "casa-sdf":
         harness.pipeline.model.set_total_steps(1)  # tau = 1 from step 1 on: gate fully open
     return harness
-
-
-def timed_step(harness, step: int, device: str) -> float:
-    import torch
-
-    from casa_plugin.ns.harness import seed_everything
-
-    seed_everything(step)
-    if device == "cuda":
-        torch.cuda.synchronize()
-    start = time.perf_counter()
-    harness.step(step)
-    if device == "cuda":
-        torch.cuda.synchronize()
-    return time.perf_counter() - start
 
 
 def interleaved(config_name: str, data: Path, iters: int, warmup: int, device: str, xi_points: str) -> dict:

@@ -27,7 +27,7 @@ import time
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from benchutil import machine, rss_mb  # noqa: E402
+from benchutil import machine, rss_mb, timed_step  # noqa: E402
 
 
 def variant_harness(row: dict, data: Path, device: str, recipe: str = "cpu", extra=()):
@@ -42,8 +42,6 @@ def variant_harness(row: dict, data: Path, device: str, recipe: str = "cpu", ext
 def time_variants(rows, data: Path, iters: int, warmup: int, device: str):
     import torch
 
-    from casa_plugin.ns.harness import seed_everything
-
     harnesses = {row["name"]: variant_harness(row, data, device) for row in rows}
     for h in harnesses.values():
         h.pipeline.model.set_total_steps(1)  # tau = 1: CALADT's gate open, SAUA at its end-of-training weights
@@ -51,17 +49,13 @@ def time_variants(rows, data: Path, iters: int, warmup: int, device: str):
     peaks = {name: 0.0 for name in harnesses}
     for step in range(1, warmup + iters + 1):
         for name, h in harnesses.items():
-            seed_everything(step)
             if device == "cuda":
-                torch.cuda.synchronize()
                 torch.cuda.reset_peak_memory_stats()
-            start = time.perf_counter()
-            h.step(step)
+            elapsed = timed_step(h, step, device)
             if device == "cuda":
-                torch.cuda.synchronize()
                 peaks[name] = max(peaks[name], torch.cuda.max_memory_allocated() / 2**20)
             if step > warmup:
-                times[name].append(time.perf_counter() - start)
+                times[name].append(elapsed)
     return {name: statistics.median(v) for name, v in times.items()}, peaks
 
 

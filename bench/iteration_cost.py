@@ -27,7 +27,7 @@ import time
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from benchutil import machine, room_data, rss_mb  # noqa: E402
+from benchutil import machine, room_data, rss_mb, timed_step  # noqa: E402
 
 CONFIGS = {
     "cpu": ("cpu", []),
@@ -51,14 +51,9 @@ def measure(name: str, data: str, iters: int, warmup: int, device: str) -> dict:
         torch.cuda.reset_peak_memory_stats()
     times = []
     for step in range(warmup + iters):
-        if device == "cuda":
-            torch.cuda.synchronize()
-        start = time.perf_counter()
-        harness.step(step)
-        if device == "cuda":
-            torch.cuda.synchronize()
+        elapsed = timed_step(harness, step, device)
         if step >= warmup:
-            times.append(time.perf_counter() - start)
+            times.append(elapsed)
     peak_rss = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
     quart = statistics.quantiles(times, n=4)
     result = {"config": name, "recipe": recipe, "extra_flags": flags, "iters": iters, "warmup": warmup,

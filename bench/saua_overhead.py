@@ -17,8 +17,7 @@ import tempfile
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from caladt_overhead import timed_step  # noqa: E402
-from benchutil import machine, room_data  # noqa: E402
+from benchutil import machine, room_data, timed_step  # noqa: E402
 from iteration_cost import CONFIGS  # noqa: E402
 
 

@@ -68,7 +68,6 @@ def test_short_training_decreases_loss_and_meshes_near_gt(tiny_dataset, tmp_path
     pred = sample_surface(np.asarray(mesh.vertices), np.asarray(mesh.faces), 20000, seed=0)
     # metric frame: the mesh occupies the room's extent, not the normalised cube
     assert np.ptp(pred, axis=0).max() > 2.0
-    d = nearest_distances(pred, np.asarray(gt.vertices))
     gt_pts = sample_surface(np.asarray(gt.vertices), np.asarray(gt.faces), 20000, seed=1)
     d = nearest_distances(pred, gt_pts)
     # after 300 CPU steps the walls are in place: most of the surface is within 15 cm of the GT
