@@ -3,10 +3,16 @@
 A table file lists rows; a row is a method plus a flag set over that method's defaults (never
 a code path). ``run_table`` trains every row for every seed (``casa train`` in a subprocess, so
 a crash fails that row only), extracts its mesh, evaluates it (``casa eval``, ScanNet protocol,
-frustum-depth culling, region-aware F-scores from ``casa regions fit`` on the GT), and writes
-``OUT/<table>.md`` / ``.csv`` with the paper's columns as mean and spread over seeds, the
-exact commands and the machine. Finished rows are skipped on a rerun; failed ones are retried
-and, if they fail again, reported as failed.
+frustum-depth culling, region-aware F-scores from ``casa regions fit`` on the GT, thin-part
+recall/precision where the GT has part labels), and writes ``OUT/<table>.md`` / ``.csv`` with
+the paper's columns as mean and spread over seeds, each row's time-averaged prior mass M (and
+lambda_base), the exact commands and the machine. Extra flags (``extra``) are appended to every
+row. Finished rows are skipped on a rerun when their flags are unchanged; failed ones (or ones
+whose flags changed) are run again and, if they fail, reported as failed.
+
+A row may take one value from another row's run: ``xi_constant_from = "ROW"`` sets
+``--pipeline.model.caladt.xi-constant`` to the mean near-surface xi that ROW's run of the same
+seed logged (the "+global sharpness" control).
 """
 
 from __future__ import annotations
@@ -24,11 +30,14 @@ import tomllib
 from pathlib import Path
 from typing import Dict, List, Optional, Sequence
 
-from casa_plugin.recipes import _format, recipes_dir
+from casa_plugin.recipes import flags_to_argv, recipes_dir
 
 TABLES = ("components", "schedules", "sources", "signal")
 METRIC_LABELS = {"acc": "Acc ↓", "comp": "Comp ↓", "prec": "Prec ↑", "recall": "Recall ↑", "fscore": "F-score ↑"}
 REGIONS = ("planar", "transitional", "high_frequency")
+XI_CONSTANT_FLAG = "--pipeline.model.caladt.xi-constant"
+#: per-face part labels of the GT mesh (casa synth writes them; casa eval --parts reads them)
+GT_PARTS_FILE = "gt_mesh_parts.npz"
 
 
 def load_table(name: str) -> Dict:
@@ -37,9 +46,34 @@ def load_table(name: str) -> Dict:
         raise KeyError(f"unknown ablation table '{name}'; available: {', '.join(TABLES)}")
     with path.open("rb") as handle:
         table = tomllib.load(handle)
-    for row in table["rows"]:
-        row["argv"] = [item for key, value in row["flags"].items() for item in (f"--{key}", _format(value))]
+    names = [row["name"] for row in table["rows"]]
+    for i, row in enumerate(table["rows"]):
+        row["argv"] = flags_to_argv(row["flags"])
+        source = row.get("xi_constant_from")
+        if source is not None and source not in names[:i]:
+            raise KeyError(f"{path}: row '{row['name']}' takes xi_constant_from '{source}', which is not an "
+                           "earlier row of the table")
     return table
+
+
+def row_command_line(row: Dict) -> str:
+    """The row's flags as they are passed to ns-train (for --list and the tables)."""
+    text = " ".join(row["argv"])
+    if row.get("xi_constant_from"):
+        text += f" {XI_CONSTANT_FLAG} <mean near-surface xi of the '{row['xi_constant_from']}' run, same seed>"
+    return text
+
+
+def parse_set_flags(items: Sequence[str]) -> List[str]:
+    """``["pipeline.model.saua.lambda-base=1.0", ...]`` (casa ablate --set) -> ns-train argv."""
+    argv: List[str] = []
+    for item in items:
+        key, sep, value = item.partition("=")
+        key = key.strip().lstrip("-")
+        if not sep or not key:
+            raise ValueError(f"--set expects KEY=VALUE (e.g. pipeline.model.saua.lambda-base=1.0), got '{item}'")
+        argv += [f"--{key}", value]
+    return argv
 
 
 def row_slug(name: str) -> str:
@@ -47,7 +81,13 @@ def row_slug(name: str) -> str:
 
 
 def _casa(*args: str) -> List[str]:
+    """What the runner executes: this interpreter's ``casa`` (the tables record ``casa ...``: :func:`_shown`)."""
     return [sys.executable, "-m", "casa_plugin.cli", *args]
+
+
+def _shown(cmd: List[str]) -> str:
+    """A command as a user types it: ``casa SUBCOMMAND ...`` (no interpreter path)."""
+    return shlex.join(["casa", *cmd[3:]])
 
 
 def _run(cmd: List[str], log: Path) -> int:
@@ -69,32 +109,73 @@ def ensure_uncertainty(data: Path, log: Path) -> None:
         raise RuntimeError(f"casa precompute failed on {data}; see {log}")
 
 
+def _row_dir(out: Path, table: str, row_name: str, seed: int) -> Path:
+    return out / "runs" / table / row_slug(row_name) / f"seed{seed}"
+
+
+def _run_dir(row_dir: Path, method: str) -> Path:
+    """The nerfstudio run folder of a row (config.yml, saua_mass.json, caladt_xi.json)."""
+    return row_dir / "run" / method / "run"
+
+
+def _xi_constant(table: str, row: Dict, seed: int, out: Path) -> float:
+    """c for a ``xi_constant_from`` row: the mean near-surface xi logged by the source row's run."""
+    source = row["xi_constant_from"]
+    src_dir = _row_dir(out, table, source, seed)
+    status_path = src_dir / "status.json"
+    state = json.loads(status_path.read_text()).get("state") if status_path.is_file() else None
+    if state != "finished":
+        raise RuntimeError(f"row '{row['name']}' needs the mean xi of row '{source}' (seed {seed}), which has not "
+                           f"finished (state: {state or 'not run'})")
+    method = json.loads(status_path.read_text()).get("method", "casa-sdf")
+    xi_file = _run_dir(src_dir, method) / "caladt_xi.json"
+    xi = json.loads(xi_file.read_text()).get("xi_mean") if xi_file.is_file() else None
+    if xi is None:
+        raise RuntimeError(f"row '{row['name']}': {xi_file} holds no mean xi (did the '{source}' run open CALADT's "
+                           "gate?)")
+    return float(xi)
+
+
 def run_row(table: str, row: Dict, seed: int, data: Path, out: Path, recipe: str, iterations: Optional[int],
-            resolution: int, thresholds: Path) -> Dict:
+            resolution: int, thresholds: Path, extra: Sequence[str] = ()) -> Dict:
     """Train, extract and evaluate one row for one seed; returns its status record."""
-    row_dir = out / "runs" / table / row_slug(row["name"]) / f"seed{seed}"
+    row_dir = _row_dir(out, table, row["name"], seed)
     row_dir.mkdir(parents=True, exist_ok=True)
     status_path = row_dir / "status.json"
-    if status_path.is_file():
-        status = json.loads(status_path.read_text())
-        if status.get("state") == "finished":
-            return status
     log = row_dir / "log.txt"
-    extra = ["--machine.seed", str(seed)]
+    flags = [*row["argv"], "--machine.seed", str(seed)]
     if iterations is not None:
-        extra += ["--max-num-iterations", str(iterations), "--optimizers.fields.scheduler.max-steps", str(iterations),
+        flags += ["--max-num-iterations", str(iterations), "--optimizers.fields.scheduler.max-steps", str(iterations),
                   "--steps-per-save", str(iterations)]
+    status = {"table": table, "row": row["name"], "seed": seed, "method": row["method"]}
+    try:
+        if row.get("xi_constant_from"):
+            flags += [XI_CONSTANT_FLAG, repr(_xi_constant(table, row, seed, out))]
+    except RuntimeError as err:
+        status.update(state="failed", failed_stage="setup", error=str(err))
+        status_path.write_text(json.dumps(status, indent=2))
+        return status
+    flags += list(extra)
+    if status_path.is_file():
+        previous = json.loads(status_path.read_text())
+        if previous.get("state") == "finished" and previous.get("flags") == flags:
+            return previous
+        if previous.get("state") == "finished":
+            print(f"casa ablate: {table} / {row['name']} / seed {seed}: flags changed since the finished run, "
+                  "running it again", flush=True)
+    run_dir = _run_dir(row_dir, row["method"])
     train = _casa("train", "--method", row["method"], "--recipe", recipe, "--data", str(data), "--output-dir",
-                  str(row_dir), "--experiment-name", "run", "--timestamp", "run", "--", *row["argv"], *extra)
-    config = row_dir / "run" / row["method"] / "run" / "config.yml"
+                  str(row_dir), "--experiment-name", "run", "--timestamp", "run", "--", *flags)
     mesh = row_dir / "mesh.ply"
     metrics = row_dir / "metrics.json"
-    extract = _casa("extract-mesh", "--load-config", str(config), "--resolution", str(resolution), "--output", str(mesh))
+    extract = _casa("extract-mesh", "--load-config", str(run_dir / "config.yml"), "--resolution", str(resolution),
+                    "--output", str(mesh))
     evaluate = _casa("eval", "--mesh", str(mesh), "--gt", str(data / "gt_mesh.ply"), "--data", str(data),
                      "--protocol", "scannet", "--cull", "frustum-depth", "--regions", str(thresholds),
                      "--output", str(metrics))
-    status = {"table": table, "row": row["name"], "seed": seed, "commands": [shlex.join(c) for c in (train, extract,
-                                                                                                     evaluate)]}
+    if (data / GT_PARTS_FILE).is_file():
+        evaluate += ["--parts", str(data / GT_PARTS_FILE)]
+    status.update(flags=flags, commands=[_shown(c) for c in (train, extract, evaluate)])
     start = time.time()
     for stage, cmd in (("train", train), ("extract-mesh", extract), ("eval", evaluate)):
         code = _run(cmd, log)
@@ -104,54 +185,88 @@ def run_row(table: str, row: Dict, seed: int, data: Path, out: Path, recipe: str
             return status
     result = json.loads(metrics.read_text())
     status.update(state="finished", seconds=round(time.time() - start, 1), metrics=result["metrics"],
-                  regions={k: v.get("fscore") for k, v in result.get("regions", {}).items()})
+                  regions={k: v.get("fscore") for k, v in result.get("regions", {}).items()},
+                  parts=result.get("parts"), prior_mass=_read_json(run_dir / "saua_mass.json"),
+                  caladt_xi=_read_json(run_dir / "caladt_xi.json"))
     status_path.write_text(json.dumps(status, indent=2))
     return status
 
 
-def _mean_spread(values: Sequence[float]) -> str:
+def _read_json(path: Path) -> Optional[Dict]:
+    return json.loads(path.read_text()) if path.is_file() else None
+
+
+def _mean_spread(values: Sequence[Optional[float]], digits: int = 3) -> str:
     values = [v for v in values if v is not None]
     if not values:
         return "n/a"
     if len(values) == 1:
-        return f"{values[0]:.3f}"
-    return f"{statistics.mean(values):.3f} ± {statistics.stdev(values):.3f}"
+        return f"{values[0]:.{digits}f}"
+    return f"{statistics.mean(values):.{digits}f} ± {statistics.stdev(values):.{digits}f}"
 
 
 def machine_line() -> str:
+    """CPU model and core count, torch version (no host names, paths or kernel strings)."""
     cpu = platform.processor() or "cpu"
     try:
         cpu = next(l.split(":", 1)[1].strip() for l in Path("/proc/cpuinfo").read_text().splitlines()
                    if l.startswith("model name"))
     except (OSError, StopIteration):
         pass
-    return f"{cpu}, {os.cpu_count()} cores, {platform.platform()}"
+    try:
+        from importlib.metadata import version
+
+        torch_version = version("torch")
+    except Exception:  # noqa: BLE001 - informational only
+        torch_version = "?"
+    return f"{cpu}, {os.cpu_count()} cores, torch {torch_version}"
+
+
+def _mass(run: Dict, key: str) -> Optional[float]:
+    return (run.get("prior_mass") or {}).get(key)
+
+
+def _thin(run: Dict, key: str) -> Optional[float]:
+    return ((run.get("parts") or {}).get("thin") or {}).get(key)
 
 
 def write_table(table: Dict, statuses: Dict[str, List[Dict]], out: Path, header: str) -> Path:
-    """``OUT/<table>.md`` and ``.csv``: mean (± std over seeds) of the paper's columns and regional F-scores."""
+    """``OUT/<table>.md`` and ``.csv``: mean (± std over seeds) of the paper's columns, regional and thin-part
+    scores, and each row's prior mass M (absolute and relative to the static-threshold baseline) and lambda_base."""
     columns = table["columns"]
+    extra_columns = ["F planar", "F transitional", "F high-freq", "thin recall", "thin prec", "M", "M / M_base",
+                     "λ_base", "seeds"]
     md = [f"# {table['caption']}", "", header, "",
-          "| Row | " + " | ".join(METRIC_LABELS[c] for c in columns) + " | F planar | F transitional | F high-freq | seeds |",
-          "|---" * (len(columns) + 5) + "|"]
+          "| Row | " + " | ".join([METRIC_LABELS[c] for c in columns] + extra_columns) + " |",
+          "|---" * (len(columns) + len(extra_columns) + 1) + "|"]
     rows_csv = []
     for row in table["rows"]:
         runs = statuses[row["name"]]
         done = [r for r in runs if r.get("state") == "finished"]
         failed = [r for r in runs if r.get("state") != "finished"]
         cells = [_mean_spread([r["metrics"][c] for r in done]) for c in columns]
-        regions = [_mean_spread([r["regions"].get(k) for r in done]) for k in REGIONS]
+        cells += [_mean_spread([r["regions"].get(k) for r in done]) for k in REGIONS]
+        cells += [_mean_spread([_thin(r, "recall") for r in done]), _mean_spread([_thin(r, "precision") for r in done])]
+        cells += [_mean_spread([_mass(r, "prior_mass") for r in done], digits=4),
+                  _mean_spread([_mass(r, "relative_to_baseline") for r in done]),
+                  _mean_spread([_mass(r, "lambda_base") if _mass(r, "lambda_base_mode") != "unused" else None
+                                for r in done], digits=4)]
         seeds = f"{len(done)}/{len(runs)}" + (" (FAILED: " + ", ".join(
             f"seed {r['seed']} at {r.get('failed_stage')}" for r in failed) + ")" if failed else "")
-        md.append(f"| {row['name']} | " + " | ".join(cells + regions) + f" | {seeds} |")
+        md.append(f"| {row['name']} | " + " | ".join(cells) + f" | {seeds} |")
         for r in runs:
             rec = {"table": table["table"], "row": row["name"], "seed": r["seed"], "state": r.get("state")}
             rec.update({c: (r.get("metrics") or {}).get(c) for c in ("acc", "comp", "prec", "recall", "fscore")})
             rec.update({f"fscore_{k}": (r.get("regions") or {}).get(k) for k in REGIONS})
+            rec.update(thin_recall=_thin(r, "recall"), thin_precision=_thin(r, "precision"),
+                       prior_mass=_mass(r, "prior_mass"), prior_mass_relative=_mass(r, "relative_to_baseline"),
+                       lambda_base=_mass(r, "lambda_base"), xi_mean=(r.get("caladt_xi") or {}).get("xi_mean"))
             rows_csv.append(rec)
-    md += ["", "Commands (one row, one seed; the others differ only in their flags and --machine.seed):", ""]
+    md += ["", "M = mean of w_prior over the training pixels and tau in [0, 1] (closed form from the cached maps); "
+           "M / M_base relative to the static-threshold Baseline on the same data.", "",
+           "Commands (one row, one seed; the others differ only in their flags and --machine.seed):", ""]
     for row in table["rows"]:
-        if statuses[row["name"]]:
+        if statuses[row["name"]] and statuses[row["name"]][0].get("commands"):
             md.append(f"- {row['name']}: `" + "` && `".join(statuses[row['name']][0]["commands"]) + "`")
     path = out / f"{table['table']}.md"
     path.write_text("\n".join(md) + "\n")
@@ -163,7 +278,8 @@ def write_table(table: Dict, statuses: Dict[str, List[Dict]], out: Path, header:
 
 
 def run_tables(names: Sequence[str], data: Path, out: Path, recipe: str, iterations: Optional[int],
-               seeds: Sequence[int], resolution: int) -> List[Path]:
+               seeds: Sequence[int], resolution: int, extra: Sequence[str] = ()) -> List[Path]:
+    """Every row x seed of the named tables (``extra``: ns-train flags appended to every row)."""
     out.mkdir(parents=True, exist_ok=True)
     log = out / "setup_log.txt"
     ensure_uncertainty(data, log)
@@ -171,9 +287,11 @@ def run_tables(names: Sequence[str], data: Path, out: Path, recipe: str, iterati
     if not thresholds.is_file():
         if _run(_casa("regions", "fit", "--gt", str(data / "gt_mesh.ply"), "--output", str(thresholds)), log) != 0:
             raise RuntimeError(f"casa regions fit failed; see {log}")
-    header = (f"Data `{data}`, recipe `{recipe}`, " + (f"{iterations} iterations" if iterations else "recipe iterations")
+    header = (f"Data `{data.name}`, recipe `{recipe}`, " + (f"{iterations} iterations" if iterations else
+                                                              "recipe iterations")
               + f", seeds {list(seeds)}, mesh {resolution}^3, ScanNet protocol (5 cm, 2 cm down-sampling), "
-              f"frustum-depth culling; machine: {machine_line()}.")
+              f"frustum-depth culling" + (f", extra flags `{shlex.join(extra)}`" if extra else "")
+              + f"; machine: {machine_line()}.")
     written = []
     for name in names:
         table = load_table(name)
@@ -182,10 +300,11 @@ def run_tables(names: Sequence[str], data: Path, out: Path, recipe: str, iterati
             statuses[row["name"]] = []
             for seed in seeds:
                 print(f"casa ablate: {name} / {row['name']} / seed {seed} ...", flush=True)
-                status = run_row(name, row, seed, data, out, recipe, iterations, resolution, thresholds)
+                status = run_row(name, row, seed, data, out, recipe, iterations, resolution, thresholds, extra)
                 print(f"casa ablate: {name} / {row['name']} / seed {seed}: {status['state']}"
                       + (f" F={status['metrics']['fscore']:.3f}" if status["state"] == "finished" else
-                         f" at {status.get('failed_stage')} (log: {status.get('log')})"), flush=True)
+                         f" at {status.get('failed_stage')} ({status.get('error') or 'log: ' + str(status.get('log'))})"),
+                      flush=True)
                 statuses[row["name"]].append(status)
         written.append(write_table(table, statuses, out, header))
     return written

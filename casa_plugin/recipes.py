@@ -36,15 +36,18 @@ def load_recipe(name: str) -> Dict:
     return recipe
 
 
-def _format(value) -> str:
+def format_flag(value) -> str:
+    """A TOML value as ns-train (tyro) reads it on the command line."""
     if isinstance(value, bool):
         return "True" if value else "False"  # tyro wants explicit booleans
     return str(value)
 
 
+def flags_to_argv(flags: Dict) -> List[str]:
+    """``{"max-num-iterations": 3000, ...}`` -> ``["--max-num-iterations", "3000", ...]``."""
+    return [item for key, value in flags.items() for item in (f"--{key}", format_flag(value))]
+
+
 def recipe_flags(name: str) -> List[str]:
     """``["--max-num-iterations", "3000", ...]`` for recipe ``name``."""
-    argv: List[str] = []
-    for key, value in load_recipe(name)["flags"].items():
-        argv += [f"--{key}", _format(value)]
-    return argv
+    return flags_to_argv(load_recipe(name)["flags"])

@@ -17,7 +17,8 @@ def flags(table, row):
 
 def test_components_rows_match_the_paper():
     rows = [r["name"] for r in load_table("components")["rows"]]
-    assert rows == ["Baseline", "+SAUA", "+CALADT", "Full"]
+    assert rows == ["Baseline", "+SAUA", "+SAUA (matched, ours)", "+CALADT", "+global sharpness (ours)", "Full",
+                    "Full (matched, ours)"]
     # Baseline: static binary prior filtering + global sharpness (the paper's description of MonoSDF)
     assert flags("components", "Baseline") == {"pipeline.model.saua.schedule": "static-threshold",
                                                "pipeline.model.caladt.lambda-h": 0.0}
@@ -27,12 +28,50 @@ def test_components_rows_match_the_paper():
     assert flags("components", "+CALADT")["pipeline.model.caladt.lambda-h"] == 1.0
     full = flags("components", "Full")
     assert full["pipeline.model.saua.schedule"] == "annealing" and full["pipeline.model.caladt.signal"] == "curvature"
+    # the matched rows differ from the paper's only in lambda_base
+    for paper_row, ours in (("+SAUA", "+SAUA (matched, ours)"), ("Full", "Full (matched, ours)")):
+        assert flags("components", ours) == {**flags("components", paper_row),
+                                             "pipeline.model.saua.lambda-base": "matched"}
+    assert "pipeline.model.saua.lambda-base" not in flags("components", "+SAUA")  # the paper's 0.1 stays the default
+    # the global-sharpness control: +CALADT with xi = c everywhere, c taken from the +CALADT run
+    control = next(r for r in load_table("components")["rows"] if r["name"] == "+global sharpness (ours)")
+    assert control["xi_constant_from"] == "+CALADT"
+    assert control["flags"] == {**flags("components", "+CALADT"), "pipeline.model.caladt.signal": "constant"}
+
+
+def test_baseline_and_static_threshold_rows_are_identical():
+    """The paper reports 0.733 vs 0.750 for these, but describes the same setting; we keep them equal."""
+    assert flags("components", "Baseline") == flags("schedules", "Static Threshold")
+
+
+def test_signal_table_runs_without_saua():
+    """The paper's Fixed row equals its Baseline and its Curvature row equals +CALADT: static-threshold priors."""
+    assert flags("signal", "Fixed") == {**flags("components", "+CALADT"), "pipeline.model.caladt.signal": "fixed"}
+    assert flags("signal", "Curvature") == flags("components", "+CALADT")
+    assert flags("signal", "AngMF uncertainty")["pipeline.model.saua.schedule"] == "static-threshold"
+
+
+def test_set_flags_and_list(capsys):
+    from casa_plugin.ablation import parse_set_flags
+    from casa_plugin.cli import main as casa_main
+
+    assert parse_set_flags(["pipeline.model.saua.lambda-base=1.0", "--max-num-iterations=500"]) == [
+        "--pipeline.model.saua.lambda-base", "1.0", "--max-num-iterations", "500"]
+    with pytest.raises(ValueError, match="KEY=VALUE"):
+        parse_set_flags(["pipeline.model.saua.lambda-base"])
+    assert casa_main(["ablate", "--list", "--table", "components", "--set", "pipeline.model.saua.eta=2.0", "--",
+                      "--max-num-iterations", "7"]) == 0
+    out = capsys.readouterr().out
+    assert "+SAUA (matched, ours)" in out and "--pipeline.model.saua.lambda-base matched" in out
+    assert "xi-constant <mean near-surface xi of the '+CALADT' run" in out
+    assert out.count("--pipeline.model.saua.eta 2.0 --max-num-iterations 7") == 7
 
 
 def test_saua_tables_are_saua_only():
     schedules = {r["name"]: r["flags"] for r in load_table("schedules")["rows"]}
     assert [f["pipeline.model.saua.schedule"] for f in schedules.values()] == [
-        "uniform", "static-threshold", "inverse-uncertainty", "annealing"]
+        "uniform", "static-threshold", "inverse-uncertainty", "annealing", "annealing"]
+    assert schedules["Annealing (matched, ours)"]["pipeline.model.saua.lambda-base"] == "matched"
     sources = {r["name"]: r["flags"] for r in load_table("sources")["rows"]}
     assert [f["pipeline.model.saua.sources"] for f in sources.values()] == ["sem", "photo", "both"]
     for f in list(schedules.values()) + list(sources.values()):

@@ -87,10 +87,9 @@ def test_checkpoints_load_strictly_both_ways(tiny_dataset, tmp_path):
     assert set(base.pipeline.model.state_dict()) == set(full.pipeline.model.state_dict())
 
 
-def test_saua_without_caches_is_a_clear_error(tiny_dataset, tmp_path):
-    full = harness("casa-sdf", tiny_dataset, tmp_path, ["--pipeline.model.saua.schedule", "annealing"])
+def test_saua_without_caches_is_a_clear_error_at_setup(tiny_dataset, tmp_path):
     with pytest.raises(RuntimeError, match="casa precompute"):
-        one_step(full, 1, seed=0)
+        harness("casa-sdf", tiny_dataset, tmp_path, ["--pipeline.model.saua.schedule", "annealing"])
 
 
 def test_angmf_signal_without_caches_is_a_clear_error(tiny_dataset, tmp_path):
@@ -145,3 +144,63 @@ def test_angmf_signal_uses_u_sem(tiny_with_caches, tmp_path):
     outputs, losses, _ = one_step(full, 95, seed=0)
     psi = outputs["sharpness"] / full.pipeline.model.field.deviation_network.get_variance()
     assert (psi > 1.0).any() and torch.isfinite(losses["rgb_loss"])
+
+
+def test_lambda_base_matched_equates_the_baselines_prior_mass(tiny_with_caches, tmp_path):
+    import json
+
+    from casa_plugin.core.saua import matched_lambda_base, prior_mass
+
+    full = harness("casa-sdf", tiny_with_caches, tmp_path, ["--pipeline.model.saua.schedule", "annealing",
+                                                            "--pipeline.model.saua.lambda-base", "matched",
+                                                            "--pipeline.model.caladt.lambda-h", "0.0"])
+    model = full.pipeline.model
+    maps = full.pipeline.datamanager.train_maps()
+    n_train = len(full.pipeline.datamanager.train_dataparser_outputs.image_filenames)
+    assert maps["u_sem"].shape[0] == n_train
+    u_total = torch.maximum(maps["u_sem"], maps["u_photo"])
+    baseline = prior_mass(u_total, "static-threshold")
+    assert 0 < baseline <= 1
+    assert model.lambda_base == pytest.approx(matched_lambda_base(u_total, baseline), rel=1e-12)
+    assert model.lambda_base > 0.1
+    record = model.prior_mass_record
+    assert record["prior_mass"] == pytest.approx(baseline, rel=1e-9)
+    assert record["relative_to_baseline"] == pytest.approx(1.0, rel=1e-9)
+    assert record["lambda_base_mode"] == "matched"
+    # the weights use the resolved lambda_base
+    seed_everything(3)
+    _, batch = full.pipeline.datamanager.next_train(50)
+    model.field.set_progress(0.0)
+    assert torch.allclose(model.prior_weights({}, batch), torch.full((64,), model.lambda_base))
+    # written beside the run's config when there is a run folder
+    model.run_dir = tmp_path / "run"
+    model.setup_prior_mass(full.pipeline.datamanager)
+    on_disk = json.loads((tmp_path / "run" / "saua_mass.json").read_text())
+    assert on_disk["lambda_base"] == pytest.approx(model.lambda_base)
+    # the paper's lambda_base: about 2 % of the baseline's mass on these maps (much less than 1)
+    paper = harness("casa-sdf", tiny_with_caches, tmp_path, ["--pipeline.model.saua.schedule", "annealing",
+                                                             "--pipeline.model.caladt.lambda-h", "0.0"])
+    assert paper.pipeline.model.prior_mass_record["relative_to_baseline"] < 0.1
+
+
+def test_constant_signal_is_a_global_sharpness_gain(tiny_dataset, tmp_path):
+    full = harness("casa-sdf", tiny_dataset, tmp_path, ["--pipeline.model.caladt.signal", "constant",
+                                                        "--pipeline.model.caladt.xi-constant", "0.5"])
+    outputs, _, _ = one_step(full, 95, seed=0)  # gate open
+    field = full.pipeline.model.field
+    psi = outputs["sharpness"] / field.deviation_network.get_variance()
+    # every sample (near the surface or not): 1 + g lambda_H c^alpha_H = 1 + 1 * 1 * 0.5^2
+    assert torch.allclose(psi, torch.full_like(psi, 1.25), rtol=1e-5)
+
+
+def test_curvature_run_logs_its_mean_near_surface_xi(tiny_dataset, tmp_path):
+    full = harness("casa-sdf", tiny_dataset, tmp_path, ["--pipeline.model.caladt.band-m", "10.0"])
+    field = full.pipeline.model.field
+    one_step(full, 10, seed=0)  # gate closed: nothing accumulated
+    assert field.xi_statistics() == {"xi_mean": None, "near_surface_samples": 0}
+    outputs, _, _ = one_step(full, 95, seed=0)
+    stats = field.xi_statistics()
+    assert stats["near_surface_samples"] > 0 and 0.0 < stats["xi_mean"] < 1.0
+    # consistent with the rendered modulation: Psi = 1 + xi^2 per sample, so mean xi^2 <= mean xi
+    psi = outputs["sharpness"] / field.deviation_network.get_variance()
+    assert float((psi - 1).mean()) <= stats["xi_mean"] + 1e-6

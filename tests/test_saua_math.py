@@ -12,6 +12,8 @@ from casa_plugin.core.saua import (
     SCHEDULES,
     fuse_uncertainty,
     kappa_0_median,
+    matched_lambda_base,
+    prior_mass,
     prior_weight,
     u_sem_from_kappa,
 )
@@ -110,3 +112,40 @@ def test_shapes_dtypes_and_bad_arguments():
         prior_weight(u, 1.5, "annealing")
     with pytest.raises(ValueError):
         prior_weight(u, 0.5, "cosine")
+
+
+def test_prior_mass_hand_values():
+    u = torch.tensor([0.0, 1.0])
+    # annealing: lambda_base (a / eta)(1 - e^(-eta / a)), a = 1 - U + eps
+    per_pixel = [0.1 * 1.001 / 4 * (1 - math.exp(-4 / 1.001)), 0.1 * 0.001 / 4 * (1 - math.exp(-4000))]
+    assert prior_mass(u, "annealing") == pytest.approx(sum(per_pixel) / 2, rel=1e-12)
+    assert prior_mass(torch.zeros(3), "annealing") == pytest.approx(0.024564816, rel=1e-8)
+    assert prior_mass(torch.zeros(3), "annealing", eta=0.0) == pytest.approx(0.1)
+    uu = np.array([0.2, 0.7, 0.4, 0.9])
+    assert prior_mass(uu, "uniform") == 1.0
+    assert prior_mass(uu, "static-threshold") == 0.5
+    assert prior_mass(uu, "static-threshold", threshold=0.8) == 0.75
+    assert prior_mass(uu, "inverse-uncertainty") == pytest.approx(0.45)
+    with pytest.raises(ValueError):
+        prior_mass(torch.zeros(0))
+
+
+@pytest.mark.parametrize("schedule", SCHEDULES)
+def test_prior_mass_equals_the_time_average_of_prior_weight(schedule):
+    """The closed form equals a fine numerical average of w_prior over tau (midpoint rule)."""
+    u = torch.linspace(0.0, 1.0, 21, dtype=torch.float64)
+    taus = (torch.arange(20000, dtype=torch.float64) + 0.5) / 20000
+    numeric = torch.stack([prior_weight(u, float(t), schedule, lambda_base=0.3) for t in taus]).mean()
+    assert prior_mass(u, schedule, lambda_base=0.3) == pytest.approx(float(numeric), rel=1e-6, abs=1e-12)
+
+
+def test_matched_lambda_base_reaches_the_target_mass():
+    assert matched_lambda_base(torch.zeros(4), 0.5) == pytest.approx(0.5 / (1.001 / 4 * (1 - math.exp(-4 / 1.001))))
+    rng = np.random.default_rng(1)
+    u = torch.from_numpy(rng.uniform(0, 1, 1000))
+    target = prior_mass(u, "static-threshold")
+    lam = matched_lambda_base(u, target)
+    assert prior_mass(u, "annealing", lambda_base=lam) == pytest.approx(target, rel=1e-12)
+    assert lam > 0.1  # the paper's lambda_base gives far less mass than the static baseline
+    with pytest.raises(ValueError):
+        matched_lambda_base(u, -1.0)

@@ -2,11 +2,16 @@
 
     casa ablate --list
     casa ablate --table components --data DIR [--recipe cpu] [--max-num-iterations N] [--seeds 0,1] --output OUT
+    casa ablate --table components --data DIR --set pipeline.model.saua.lambda-base=1.0 --output OUT
+    casa ablate --table components --data DIR --output OUT -- --pipeline.model.saua.eta 2.0
 
 Each row x seed: ``casa train`` (subprocess), ``casa extract-mesh``, ``casa eval`` (ScanNet protocol,
 frustum-depth culling, region-aware F-scores). Writes OUT/<table>.md and .csv (mean ± std over
 seeds, the commands, the machine). Rerunning skips finished rows; failed rows are retried and
-reported as failed if they fail again. SAUA rows need the uncertainty caches: made here with
+reported as failed if they fail again; a finished row whose flags changed runs again. Extra flags
+(--set KEY=VALUE, repeatable, or ns-train flags after --) apply to every row: a study at another
+lambda_base or budget needs no new table file. Every row reports its time-averaged prior mass M
+(and M relative to the static-threshold Baseline). SAUA rows need the uncertainty caches: made here with
 `casa precompute --kappa synthetic` for `casa synth` data, otherwise run `casa precompute` first.
 """
 
@@ -27,12 +32,22 @@ def add_parser(subparsers) -> None:
     p.add_argument("--seeds", default="0", help="comma-separated seeds (default: %(default)s)")
     p.add_argument("--resolution", type=int, default=256, help="marching-cubes grid (default: %(default)s)")
     p.add_argument("--output", type=Path, default=Path("ablation"), help="output folder (default: %(default)s)")
+    p.add_argument("--set", dest="set_flags", action="append", default=[], metavar="KEY=VALUE",
+                   help="an ns-train flag for every row, e.g. pipeline.model.saua.lambda-base=1.0 (repeatable)")
+    p.add_argument("ns_train_args", nargs=argparse.REMAINDER, help="after '--': ns-train flags for every row")
     p.set_defaults(func=run)
 
 
 def run(args) -> int:
-    from casa_plugin.ablation import TABLES, load_table, run_tables
+    from casa_plugin.ablation import TABLES, load_table, parse_set_flags, row_command_line, run_tables
     from casa_plugin.cli import CasaError
+
+    try:
+        extra = parse_set_flags(args.set_flags)
+    except ValueError as err:
+        raise CasaError(str(err)) from err
+    remainder = list(args.ns_train_args)
+    extra += remainder[1:] if remainder[:1] == ["--"] else remainder
 
     names = list(TABLES) if args.table == "all" else [args.table]
     for name in names:
@@ -43,7 +58,8 @@ def run(args) -> int:
             table = load_table(name)
             print(f"{name}: {table['caption']}")
             for row in table["rows"]:
-                print(f"    {row['name']:18s} ns-train {row['method']} {' '.join(row['argv'])}")
+                print(f"    {row['name']:26s} ns-train {row['method']} {row_command_line(row)}"
+                      + (f" {' '.join(extra)}" if extra else ""))
         return 0
     if args.data is None or not (args.data / "meta_data.json").is_file() or not (args.data / "gt_mesh.ply").is_file():
         raise CasaError(f"--data must be a dataset with meta_data.json and gt_mesh.ply (got {args.data}); "
@@ -54,7 +70,7 @@ def run(args) -> int:
         raise CasaError(f"--seeds must be comma-separated integers, got '{args.seeds}'") from err
     try:
         written = run_tables(names, args.data, args.output, args.recipe, args.max_num_iterations, seeds,
-                             args.resolution)
+                             args.resolution, extra)
     except RuntimeError as err:
         raise CasaError(str(err)) from err
     for path in written:

@@ -103,6 +103,7 @@ def caladt_modulation(
     signal: str = "curvature",
     xi_signal: Tensor = None,
     per_ray: Optional[Tuple[int, int]] = None,
+    xi_constant: float = 0.0,
 ) -> Tuple[Tensor, Tensor]:
     """Psi_H and xi for a batch of samples, evaluated only near the surface.
 
@@ -117,7 +118,9 @@ def caladt_modulation(
         band, delta, radius: near-surface band, finite-difference step (0.01 R), R.
         gate, lambda_h, alpha_h: g(tau), lambda_H, alpha_H.
         signal: "curvature" (xi from |H_est|), "angmf" (xi = the given ``xi_signal`` (N,), e.g.
-            the ray pixel's U_sem), or "fixed" (xi = 0: Psi_H = 1).
+            the ray pixel's U_sem), "fixed" (xi = 0: Psi_H = 1), or "constant" (xi = ``xi_constant``
+            at EVERY sample, near the surface or not: a global sharpness gain 1 + g lambda_H c^alpha_H,
+            the control that tells spatial adaptation from a globally sharper density).
         per_ray: None = |H_est| at every near-surface sample (the paper's per-sample xi(x)); or
             (R, S) = the samples are R rays x S samples (row-major): |H_est| is evaluated once per ray,
             at its near-surface sample of smallest |f|, and shared by that ray's near-surface
@@ -130,6 +133,11 @@ def caladt_modulation(
     xi = torch.zeros_like(sdf)
     if signal == "fixed" or gate == 0.0 or lambda_h == 0.0:
         return torch.ones_like(sdf), xi
+    if signal == "constant":
+        if not 0.0 <= xi_constant <= 1.0:
+            raise ValueError(f"xi_constant must lie in [0, 1] (xi = tanh(...) does), got {xi_constant}")
+        xi = torch.full_like(sdf, float(xi_constant))
+        return sharpness_modulation(xi, gate, lambda_h, alpha_h), xi
     near = sdf.abs() < band
     if signal == "curvature" and per_ray is not None:
         rays, samples = per_ray
@@ -150,5 +158,5 @@ def caladt_modulation(
             raise ValueError("signal 'angmf' needs xi_signal (the per-ray U_sem from the SAUA caches)")
         xi = torch.where(near, xi_signal.reshape(-1).to(sdf.dtype), xi)
     else:
-        raise ValueError(f"unknown CALADT signal '{signal}' (expected fixed, angmf or curvature)")
+        raise ValueError(f"unknown CALADT signal '{signal}' (expected fixed, angmf, curvature or constant)")
     return sharpness_modulation(xi, gate, lambda_h, alpha_h), xi

@@ -190,6 +190,75 @@ def prior_weight(
     return lambda_base * torch.exp(-eta * tau_t / (1.0 - u + eps))
 
 
+def prior_mass(
+    u_total: ArrayLike,
+    schedule: str = "annealing",
+    lambda_base: float = LAMBDA_BASE,
+    eta: float = ETA,
+    eps: float = EPS,
+    threshold: float = THRESHOLD,
+) -> float:
+    """Time-averaged prior mass M = mean over pixels r and tau in [0, 1] of w_prior(r, tau), in closed form.
+
+    M is what a schedule gives the prior losses over a whole run (tau uniform in [0, 1]), so rows of
+    an ablation can be compared at equal prior strength. Per pixel, with U = U_total(r):
+
+    * ``uniform``: 1;  ``static-threshold``: 1[U < threshold];  ``inverse-uncertainty``: 1 - U
+      (no time dependence);
+    * ``annealing``: int_0^1 lambda_base e^(-eta tau / a) dtau = lambda_base (a / eta) (1 - e^(-eta / a)),
+      a = 1 - U + eps (lambda_base when eta = 0).
+
+    Args:
+        u_total: (...) fused uncertainty of every training pixel (torch or numpy), values in [0, 1].
+        schedule, lambda_base, eta, eps, threshold: as in :func:`prior_weight`.
+    Returns:
+        M as a Python float.
+
+    Example (annealing, defaults): U = 0 -> 0.1 (1.001 / 4)(1 - e^(-4 / 1.001)) = 0.024565;
+    U = 1 -> 0.1 (0.001 / 4)(1 - e^(-4000)) = 0.000025.
+    """
+    u = _as_float(u_total).double().reshape(-1)
+    if u.numel() == 0:
+        raise ValueError("prior_mass: no pixels")
+    if schedule not in SCHEDULES:
+        raise ValueError(f"schedule must be one of {SCHEDULES}, got {schedule!r}")
+    if schedule == "uniform":
+        return 1.0
+    if schedule == "static-threshold":
+        return float((u < threshold).double().mean())
+    if schedule == "inverse-uncertainty":
+        return float((1.0 - u).mean())
+    return float(lambda_base) * float(_annealing_integral(u, eta, eps).mean())
+
+
+def matched_lambda_base(u_total: ArrayLike, target_mass: float, eta: float = ETA, eps: float = EPS) -> float:
+    """lambda_base whose annealing schedule has the prior mass ``target_mass`` on these pixels.
+
+    M is linear in lambda_base (:func:`prior_mass`), so
+    lambda_base = target_mass / mean_r[(a / eta)(1 - e^(-eta / a))], a = 1 - U_total(r) + eps.
+    ``--pipeline.model.saua.lambda-base matched`` uses the static-threshold baseline's M as the target.
+
+    Example: every U = 0, defaults, target 0.5 -> 0.5 / 0.24565 = 2.0354.
+    """
+    u = _as_float(u_total).double().reshape(-1)
+    if u.numel() == 0:
+        raise ValueError("matched_lambda_base: no pixels")
+    if not target_mass >= 0:
+        raise ValueError(f"target prior mass must be >= 0, got {target_mass}")
+    unit = float(_annealing_integral(u, eta, eps).mean())
+    if not unit > 0:
+        raise ValueError("matched_lambda_base: the annealing schedule has zero mass on these pixels")
+    return float(target_mass) / unit
+
+
+def _annealing_integral(u: Tensor, eta: float, eps: float) -> Tensor:
+    """int_0^1 e^(-eta tau / a) dtau = (a / eta)(1 - e^(-eta / a)) per pixel, a = 1 - u + eps."""
+    a = 1.0 - u + eps
+    if eta == 0:
+        return torch.ones_like(a)
+    return -(a / eta) * torch.expm1(-eta / a)
+
+
 def _as_float(x) -> Tensor:
     x = torch.as_tensor(x)
     return x if x.is_floating_point() else x.float()

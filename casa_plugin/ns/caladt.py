@@ -43,9 +43,14 @@ class CaladtConfig:
     """Progress (step / max steps) where the gate g(tau) starts to open."""
     tau_1: float = 0.6
     """Progress where the gate is fully open."""
-    signal: Literal["curvature", "angmf", "fixed"] = "curvature"
+    signal: Literal["curvature", "angmf", "fixed", "constant"] = "curvature"
     """Modulation signal xi: 'curvature' = tanh(|H_est| R) (paper); 'angmf' = the ray pixel's U_sem
-    (needs the SAUA caches: casa precompute + the uncertainty datamanager); 'fixed' = 0 (global s)."""
+    (needs the SAUA caches: casa precompute + the uncertainty datamanager; camera renders without a
+    cached map, e.g. novel viewer poses, use xi = 0 with a warning); 'fixed' = 0 (global s);
+    'constant' = xi-constant at every sample (a control: a globally sharper density, not an adaptive one)."""
+    xi_constant: float = 0.0
+    """c for signal 'constant' (xi = c everywhere, in [0, 1]); e.g. the mean near-surface xi that a
+    'curvature' run logs (caladt_xi.json in its run folder)."""
     band_m: float = 0.05
     """xi is evaluated only where |f(x)| < band_m metres (converted with the dataset's recorded scale); 0 elsewhere."""
     delta_rel: float = 0.01
@@ -78,6 +83,8 @@ class CaladtSDFField(CasaSDFField):
         self.caladt_band = 0.05
         self.progress = 0.0
         self._per_sample_sharpness: Optional[Tensor] = None
+        self._warned_no_u_sem = False
+        self.reset_xi_statistics()
 
     def configure_caladt(self, config: CaladtConfig, radius: float, band: float) -> None:
         """Set the CALADT knobs; ``radius`` R and ``band`` are in field units."""
@@ -98,6 +105,43 @@ class CaladtSDFField(CasaSDFField):
         """False while Psi_H = 1 everywhere: then the host's get_alpha runs unchanged."""
         return self.caladt.signal != "fixed" and self.caladt.lambda_h != 0.0 and self.gate > 0.0
 
+    def reset_xi_statistics(self) -> None:
+        """Restart the running mean of xi over the near-surface training samples (see :meth:`xi_statistics`)."""
+        self._xi_sum = torch.zeros((), dtype=torch.float64)
+        self._xi_count = 0
+
+    def xi_statistics(self) -> dict:
+        """Mean xi over the near-surface samples (|f| < band) of the training steps with the gate open.
+
+        Kept as plain attributes (not buffers): it restarts on resume. The 'constant' control uses it as c."""
+        count = int(self._xi_count)
+        return {"xi_mean": float(self._xi_sum) / count if count else None, "near_surface_samples": count}
+
+    def _accumulate_xi(self, sdf: Tensor, xi: Tensor) -> None:
+        near = sdf.reshape(-1).abs() < self.caladt_band
+        self._xi_sum = self._xi_sum + xi[near].double().sum().cpu()
+        self._xi_count += int(near.sum())
+
+    def _u_sem_signal(self, ray_samples: RaySamples, num_samples: int, like: Tensor) -> Tensor:
+        """The ray pixel's U_sem for the 'angmf' signal. Training needs it (a missing map is a
+        configuration error); renders of a camera without a cached map (a novel viewer pose,
+        a mesh query) use xi = 0 and warn once."""
+        metadata = ray_samples.metadata or {}
+        if "u_sem" in metadata:
+            return metadata["u_sem"].reshape(-1)
+        if self.training:
+            raise RuntimeError(
+                "CALADT signal 'angmf' needs the per-ray U_sem of the SAUA caches: run "
+                "`casa precompute --data DATA` and train with the uncertainty datamanager (casa-sdf)"
+            )
+        if not self._warned_no_u_sem:
+            import warnings
+
+            warnings.warn("CALADT signal 'angmf': no cached U_sem for these rays (a camera without a SAUA map); "
+                          "rendering them with xi = 0 (the global sharpness)", stacklevel=2)
+            self._warned_no_u_sem = True
+        return torch.zeros(num_samples, dtype=like.dtype, device=like.device)
+
     def normals_no_graph(self, points: Tensor) -> Tensor:
         """Unit SDF normals at ``points`` (M,3): first-order autograd, no graph kept, detached."""
         with torch.enable_grad():
@@ -114,19 +158,16 @@ class CaladtSDFField(CasaSDFField):
             normals = torch.nn.functional.normalize(gradients.detach().reshape(-1, 3), dim=-1)
             xi_signal = None
             if cfg.signal == "angmf":
-                metadata = ray_samples.metadata or {}
-                if "u_sem" not in metadata:
-                    raise RuntimeError(
-                        "CALADT signal 'angmf' needs the per-ray U_sem of the SAUA caches: run "
-                        "`casa precompute --data DATA` and train with the uncertainty datamanager (casa-sdf)"
-                    )
-                xi_signal = metadata["u_sem"].reshape(-1)
-            psi, _ = caladt_modulation(
+                xi_signal = self._u_sem_signal(ray_samples, sdf.numel(), sdf)
+            psi, xi = caladt_modulation(
                 points, sdf.detach(), normals, self.normals_no_graph,
                 band=self.caladt_band, delta=cfg.delta_rel * self.caladt_radius, radius=self.caladt_radius,
                 gate=self.gate, lambda_h=cfg.lambda_h, alpha_h=cfg.alpha_h, signal=cfg.signal, xi_signal=xi_signal,
                 per_ray=tuple(sdf.shape[:2]) if cfg.xi_points == "per-ray" and sdf.dim() == 3 else None,
+                xi_constant=cfg.xi_constant,
             )
+            if self.training:
+                self._accumulate_xi(sdf.detach(), xi)
         return psi.reshape(sdf.shape)
 
     def get_alpha(self, ray_samples: RaySamples, sdf: Optional[Tensor] = None, gradients: Optional[Tensor] = None):

@@ -13,7 +13,8 @@ strictly in both directions.
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from typing import Dict, List, Literal, Optional, Type
+from pathlib import Path
+from typing import Dict, List, Literal, Optional, Type, Union
 
 import numpy as np
 from torch import Tensor
@@ -37,8 +38,10 @@ class SauaConfig:
     'inverse-uncertainty' w = 1 - U_total (static, no time decay)."""
     sources: Literal["both", "sem", "photo"] = "both"
     """Uncertainty sources (the paper's sources table): U_total = max(U_sem, U_photo) ('both'), U_sem or U_photo."""
-    lambda_base: float = 0.1
-    """lambda_base, initial prior strength of the annealing schedule (paper: 0.1)."""
+    lambda_base: Union[float, Literal["matched"]] = 0.1
+    """lambda_base, initial prior strength of the annealing schedule (paper: 0.1). 'matched' (ours): set once at
+    setup from the cached maps so that the run's time-averaged prior mass M (mean of w_prior over training pixels
+    and tau) equals the static-threshold baseline's M on this dataset. M and lambda_base go to saua_mass.json."""
     eta: float = 4.0
     """eta, global annealing speed (paper: 4.0)."""
     eps: float = 1e-3
@@ -77,6 +80,11 @@ def field_units_per_metre(metadata: dict) -> float:
     return float(metadata.get("depth_scale_to_field", 1.0)) / metres_per_data_unit
 
 
+#: files every casa-sdf training writes into its run folder (beside config.yml)
+SAUA_MASS_FILE = "saua_mass.json"
+CALADT_XI_FILE = "caladt_xi.json"
+
+
 class CasaSDFModel(CasaMonoSDFModel):
     """casa-monosdf with a CALADT field; tau = step / max_num_iterations drives g(tau)."""
 
@@ -91,6 +99,11 @@ class CasaSDFModel(CasaMonoSDFModel):
         band = self.config.caladt.band_m * field_units_per_metre(metadata)
         self.field.configure_caladt(self.config.caladt, radius=radius, band=band)
         self.total_steps: Optional[int] = None
+        lam = self.config.saua.lambda_base
+        #: lambda_base in use: the configured number, or (for 'matched') resolved by setup_prior_mass
+        self.lambda_base: Optional[float] = None if lam == "matched" else float(lam)
+        self.prior_mass_record: Optional[Dict] = None
+        self.run_dir: Optional[Path] = None
 
     def set_total_steps(self, total_steps: int) -> None:
         """Number of training iterations tau is measured against (the trainer's max_num_iterations)."""
@@ -106,8 +119,14 @@ class CasaSDFModel(CasaMonoSDFModel):
         trainer = training_callback_attributes.trainer
         if trainer is not None and getattr(trainer, "config", None) is not None:
             self.set_total_steps(trainer.config.max_num_iterations)
+        base_dir = getattr(trainer, "base_dir", None)
+        self.run_dir = Path(base_dir) if base_dir is not None else None
+        pipeline = training_callback_attributes.pipeline
+        self.setup_prior_mass(getattr(pipeline, "datamanager", None))
         callbacks.append(TrainingCallback(where_to_run=[TrainingCallbackLocation.BEFORE_TRAIN_ITERATION],
                                           update_every_num_iters=1, func=self.update_to_step))
+        callbacks.append(TrainingCallback(where_to_run=[TrainingCallbackLocation.AFTER_TRAIN_ITERATION],
+                                          update_every_num_iters=1, func=self._write_xi_statistics))
         if self.config.saua.histogram_every > 0:
             callbacks.append(TrainingCallback(where_to_run=[TrainingCallbackLocation.AFTER_TRAIN_ITERATION],
                                               update_every_num_iters=self.config.saua.histogram_every,
@@ -115,6 +134,62 @@ class CasaSDFModel(CasaMonoSDFModel):
         return callbacks
 
     # ------------------------------------------------------------------ SAUA
+
+    def setup_prior_mass(self, datamanager) -> Optional[Dict]:
+        """Once, before training: the run's time-averaged prior mass M in closed form from the cached maps
+        (``casa_plugin.core.saua.prior_mass``), the static-threshold baseline's M on the same pixels, and for
+        ``lambda-base matched`` the lambda_base that equates the two. Printed, kept as metrics, and written
+        to RUN_DIR/saua_mass.json. Without caches only the uniform schedule can run (M = 1)."""
+        from casa_plugin.core.saua import fuse_uncertainty, matched_lambda_base, prior_mass
+
+        cfg = self.config.saua
+        maps = datamanager.train_maps() if hasattr(datamanager, "train_maps") else None
+        if maps is None:
+            if cfg.schedule != "uniform":
+                raise RuntimeError(
+                    f"SAUA schedule '{cfg.schedule}' needs the cached uncertainty maps, and none were loaded: run "
+                    "`casa precompute --data DATA` and train with the uncertainty datamanager (casa-sdf's default), "
+                    "or use --pipeline.model.saua.schedule uniform")
+            record = {"schedule": cfg.schedule, "prior_mass": 1.0, "baseline_prior_mass": None,
+                      "relative_to_baseline": None, "lambda_base": self.lambda_base, "lambda_base_mode": "unused"}
+        else:
+            u_total = fuse_uncertainty(maps.get("u_sem"), maps.get("u_photo"), cfg.sources)
+            # the reference: the components table's Baseline (static threshold on max(U_sem, U_photo))
+            u_both = fuse_uncertainty(maps["u_sem"], maps["u_photo"], "both")
+            baseline = prior_mass(u_both, "static-threshold", threshold=cfg.threshold)
+            mode = "matched" if cfg.lambda_base == "matched" else "set"
+            if mode == "matched":
+                self.lambda_base = matched_lambda_base(u_total, baseline, eta=cfg.eta, eps=cfg.eps)
+            mass = prior_mass(u_total, cfg.schedule, lambda_base=self.lambda_base, eta=cfg.eta, eps=cfg.eps,
+                              threshold=cfg.threshold)
+            record = {"schedule": cfg.schedule, "sources": cfg.sources, "prior_mass": mass,
+                      "baseline_prior_mass": baseline, "relative_to_baseline": mass / baseline if baseline else None,
+                      "lambda_base": self.lambda_base,
+                      "lambda_base_mode": mode if cfg.schedule == "annealing" else "unused",
+                      "training_pixels": int(u_total.numel())}
+        self.prior_mass_record = record
+        rel = record["relative_to_baseline"]
+        print(f"SAUA: schedule {cfg.schedule}, prior mass M = {record['prior_mass']:.5f}"
+              + (f" ({rel:.3f} x the static-threshold baseline's {record['baseline_prior_mass']:.5f})" if rel else "")
+              + (f", lambda_base = {self.lambda_base:.5f} ({record['lambda_base_mode']})"
+                 if cfg.schedule == "annealing" else ""), flush=True)
+        self._write_run_json(SAUA_MASS_FILE, record)
+        return record
+
+    def _write_run_json(self, name: str, record: Dict) -> None:
+        if self.run_dir is None:
+            return
+        from casa_plugin.saua_cache import atomic_write_json
+
+        self.run_dir.mkdir(parents=True, exist_ok=True)
+        atomic_write_json(self.run_dir / name, record)
+
+    def _write_xi_statistics(self, step: int) -> None:
+        """RUN_DIR/caladt_xi.json: the mean near-surface xi so far (every 100 steps and at the last step)."""
+        last = self.total_steps is not None and step + 1 >= self.total_steps
+        if (step + 1) % 100 == 0 or last:
+            record = dict(self.field.xi_statistics(), step=int(step), signal=self.config.caladt.signal)
+            self._write_run_json(CALADT_XI_FILE, record)
 
     def prior_weights(self, outputs: Dict[str, Tensor], batch: Dict[str, Tensor]) -> Optional[Tensor]:
         """w_prior(r, tau) per ray (R,), or None for the uniform schedule (w = 1, the baseline's code path)."""
@@ -132,7 +207,10 @@ class CasaSDFModel(CasaMonoSDFModel):
                 "(casa-sdf's default), or use --pipeline.model.saua.schedule uniform"
             )
         u_total = fuse_uncertainty(batch.get("u_sem"), batch.get("u_photo"), cfg.sources).to(self.device)
-        weights = prior_weight(u_total.reshape(-1), self.field.progress, cfg.schedule, lambda_base=cfg.lambda_base,
+        if self.lambda_base is None:
+            raise RuntimeError("lambda-base 'matched' is resolved from the caches when training starts "
+                               "(setup_prior_mass); it was not, so there is no prior weight to use")
+        weights = prior_weight(u_total.reshape(-1), self.field.progress, cfg.schedule, lambda_base=self.lambda_base,
                                eta=cfg.eta, eps=cfg.eps, threshold=cfg.threshold)
         self.last_prior_weights = weights.detach()
         return weights
@@ -154,6 +232,13 @@ class CasaSDFModel(CasaMonoSDFModel):
             weights = getattr(self, "last_prior_weights", None)
             if weights is not None:
                 metrics["saua_w_prior_mean"] = float(weights.mean())
+            if self.prior_mass_record is not None:
+                metrics["saua_prior_mass"] = self.prior_mass_record["prior_mass"]
+                if self.lambda_base is not None:
+                    metrics["saua_lambda_base"] = self.lambda_base
+            xi = self.field.xi_statistics()["xi_mean"]
+            if xi is not None:
+                metrics["caladt_xi_mean"] = xi
         return metrics
 
     def get_image_metrics_and_images(self, outputs, batch):

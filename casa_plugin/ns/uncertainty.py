@@ -86,6 +86,12 @@ class CasaUncertaintyDataManager(CasaDataManager):
             self.fixed_indices_eval_dataloader = _WithUncertainty(self.fixed_indices_eval_dataloader, self)
 
     # ------------------------------------------------------------------ lookups
+    def train_maps(self) -> Optional[Dict[str, Tensor]]:
+        """{key: (N_train, H, W)} maps of the training images, or None when no cache is loaded."""
+        if not self._maps:
+            return None
+        return {key: m[self._frame_of["train"]] for key, m in self._maps.items()}
+
     def lookup_rays(self, indices: Tensor, split: str = "train") -> Dict[str, Tensor]:
         """Per-ray maps at ``indices`` (R, 3) = [camera_idx, y, x] of ``split`` -> {key: (R,)}."""
         if not self._maps:
