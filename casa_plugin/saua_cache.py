@@ -37,6 +37,7 @@ import hashlib
 import json
 import os
 import platform
+import shlex
 import time
 from dataclasses import dataclass, field, replace
 from pathlib import Path
@@ -79,6 +80,8 @@ class PrecomputeOptions:
     output_dir: Optional[Path] = None
     """cache folder (default ``DATA/casa_uncertainty``)."""
     angmf_input_size: Tuple[int, int] = (480, 640)
+    allow_external_paths: bool = False
+    """accept dataset files outside the dataset root (absolute or '..' paths)."""
 
 
 # ----------------------------------------------------------------------------- files
@@ -178,23 +181,20 @@ def read_manifest(folder: Path) -> Optional[Dict]:
 
 
 # ------------------------------------------------------------------------- inputs
-def _load_array(path: Path, shape: Tuple[int, ...], what: str) -> np.ndarray:
+def _load_array(path: Path, shape: Tuple[int, ...], key: str, where: str = "") -> np.ndarray:
+    """A prior array through the dataset validator (header, float dtype, shape, finite values, normal
+    range); ``key`` is its meta_data.json key (e.g. ``mono_depth_path``)."""
+    from casa_plugin.dataset.validate import DataFormatError, load_prior
+
     try:
-        arr = np.load(path, allow_pickle=False)
-    except (OSError, ValueError) as err:
-        raise PrecomputeError(f"{path}: cannot read {what} ({err})") from None
-    if arr.shape != shape:
-        raise PrecomputeError(f"{path}: {what} has shape {arr.shape}, expected {shape} "
-                              "(image height/width from meta_data.json)")
-    bad = int(np.count_nonzero(~np.isfinite(arr)))
-    if bad:
-        raise PrecomputeError(f"{path}: {what} has {bad} NaN/Inf values; fix or regenerate this file")
-    return arr.astype(np.float32, copy=False)
+        return load_prior(Path(path), key, shape, where)
+    except DataFormatError as err:
+        raise PrecomputeError(str(err)) from None
 
 
 def load_kappa(path: Path, shape: Tuple[int, int]) -> np.ndarray:
     """(H, W) kappa from a .npy, validated: shape, finite, > 0 (errors name the file and count)."""
-    k = _load_array(path, shape, "kappa")
+    k = _load_array(path, shape, "kappa_path", "kappa")
     bad = int(np.count_nonzero(k <= 0))
     if bad:
         raise PrecomputeError(f"{path}: kappa must be > 0, found {bad} values <= 0")
@@ -258,20 +258,86 @@ def _rel(path: Path, root: Path) -> str:
         return str(Path(path).resolve())
 
 
+def camera_record(meta: Dict, index: int, sources: Sequence[int]) -> Dict:
+    """What U_photo of frame ``index`` depends on in meta_data.json: its camera (intrinsics and
+    camtoworld), the image size, its source views and their cameras; sha1 of each part."""
+    from casa_plugin.dataset.validate import camera_fingerprint
+
+    return {"camera": _sha1_json([camera_fingerprint(meta, index), [int(meta["height"]), int(meta["width"])]]),
+            "sources": [int(j) for j in sources],
+            "source_cameras": _sha1_json([camera_fingerprint(meta, j) for j in sources])}
+
+
+def _check_cameras(manifest: Dict, wanted: Sequence[str], entries: Dict[str, Dict], data_dir: Path,
+                   folder: Path, fix: str) -> None:
+    """Refuse a cache whose per-image cameras, image size or source views differ from meta_data.json's now."""
+    from casa_plugin.dataset.validate import DataFormatError, read_meta, read_pairs
+
+    try:
+        meta = read_meta(data_dir, allow_external_paths=True, check_files=False)
+        pairs = read_pairs(data_dir, meta, allow_external_paths=True)
+    except DataFormatError as err:
+        raise UncertaintyCacheError(str(err)) from None
+    index = {_rel(data_dir / f["rgb_path"], data_dir): i for i, f in enumerate(meta["frames"])}
+    params = manifest.get("parameters", {})
+    recorded_rule = params.get("source_rule")
+    k = int(params.get("source_views") or 0)
+    for path in wanted:
+        e = entries[path]
+        rec = e.get("cameras")
+        if rec is None:
+            raise UncertaintyCacheError(f"{folder / MANIFEST_NAME} was written by an older casa precompute that did not "
+                                        "record the cameras it used, so it cannot be checked against meta_data.json; "
+                                        f"recompute with: {fix} --force")
+        i = index.get(path)
+        if i is None:
+            raise UncertaintyCacheError(f"{folder}: {path} is not a frame of meta_data.json; recompute with: {fix}")
+        if pairs is not None:
+            if recorded_rule != "pairs":
+                raise UncertaintyCacheError(f"{folder}: the cache is stale: meta_data.json now has 'pairs', the cache "
+                                            f"chose source views by co-visibility; recompute with: {fix}")
+            sources = pairs[i][:k]
+        else:
+            if recorded_rule == "pairs":
+                raise UncertaintyCacheError(f"{folder}: the cache is stale: it used the 'pairs' of meta_data.json, "
+                                            f"which has none now; recompute with: {fix}")
+            sources = rec["sources"]
+        if any(not 0 <= j < len(meta["frames"]) for j in sources):
+            raise UncertaintyCacheError(f"{folder}: the cache is stale: source views {sources} of {path} are not "
+                                        f"frames of the dataset now; recompute with: {fix}")
+        now = camera_record(meta, i, sources)
+        what = None
+        if now["camera"] != rec["camera"]:
+            what = f"the camera (camtoworld / intrinsics) or image size of frame {i}"
+        elif now["sources"] != rec["sources"]:
+            what = f"the source views of frame {i} (pairs: {rec['sources']} -> {now['sources']})"
+        elif now["source_cameras"] != rec["source_cameras"]:
+            what = f"the camera of a source view {now['sources']} of frame {i}"
+        if what:
+            raise UncertaintyCacheError(f"{folder}: the cache is stale: {what} ({path}) changed in meta_data.json "
+                                        f"after the cache was computed; recompute with: {fix}")
+
+
 def precompute_command(data_dir: Path, parameters: Optional[Dict] = None, force: bool = False) -> str:
-    """The ``casa precompute`` command line that (re)creates a cache with these parameters."""
-    cmd = f"casa precompute --data {data_dir}"
+    """The ``casa precompute`` command line that (re)creates a cache with these parameters
+    (paths shell-quoted, so that the command can be pasted as it is)."""
+    q = lambda value: shlex.quote(str(value))  # noqa: E731
+    cmd = f"casa precompute --data {q(data_dir)}"
     p = parameters or {}
     if p.get("kappa"):
         cmd += f" --kappa {p['kappa']}"
         if p["kappa"] == "angmf" and p.get("angmf_checkpoint"):
-            cmd += f" --angmf-checkpoint {p['angmf_checkpoint']}"
+            cmd += f" --angmf-checkpoint {q(p['angmf_checkpoint'])}"
         if p["kappa"] == "dir" and p.get("kappa_dir"):
-            cmd += f" --kappa-dir {p['kappa_dir']}"
+            cmd += f" --kappa-dir {q(p['kappa_dir'])}"
     if p.get("warp"):
         cmd += f" --warp {p['warp']}"
     if p.get("source_views"):
         cmd += f" --source-views {p['source_views']}"
+    if p.get("output_dir"):
+        cmd += f" --output-dir {q(p['output_dir'])}"
+    if p.get("allow_external_paths"):
+        cmd += " --allow-external-paths"
     return cmd + (" --force" if force else "")
 
 
@@ -298,7 +364,7 @@ def precompute(data_dir: Path, options: PrecomputeOptions, log: Optional[Log] = 
 
     from casa_plugin.core import photometric as P
     from casa_plugin.core.saua import kappa_0_median, u_sem_from_kappa
-    from casa_plugin.ns.data import DataFormatError, read_meta, read_pairs
+    from casa_plugin.dataset.validate import DataFormatError, read_meta, read_pairs
 
     log = log or (lambda msg: print(f"casa precompute: {msg}", flush=True))
     t_start = time.perf_counter()
@@ -317,8 +383,8 @@ def precompute(data_dir: Path, options: PrecomputeOptions, log: Optional[Log] = 
     if opts.source_views < 1:
         raise PrecomputeError(f"--source-views must be >= 1, got {opts.source_views}")
     try:
-        meta = read_meta(data_dir)
-        pairs = read_pairs(data_dir, meta)
+        meta = read_meta(data_dir, allow_external_paths=opts.allow_external_paths)
+        pairs = read_pairs(data_dir, meta, allow_external_paths=opts.allow_external_paths)
     except DataFormatError as err:
         raise PrecomputeError(str(err)) from None
     device = torch.device(_resolve_device(opts.device))
@@ -397,6 +463,8 @@ def precompute(data_dir: Path, options: PrecomputeOptions, log: Optional[Log] = 
         "kappa_dir": str(Path(opts.kappa_dir).absolute()) if opts.kappa == "dir" else None,
         "source_views": opts.source_views,
         "source_rule": source_rule,
+        "output_dir": str(Path(opts.output_dir).absolute()) if opts.output_dir else None,
+        "allow_external_paths": bool(opts.allow_external_paths),
         "warp": opts.warp,
         "occlusion_tolerance": opts.occlusion_tolerance,
         "patch_size": P.PATCH_SIZE, "ssim_sigma": P.SSIM_SIGMA, "ssim_c1": P.SSIM_C1, "ssim_c2": P.SSIM_C2,
@@ -441,6 +509,7 @@ def precompute(data_dir: Path, options: PrecomputeOptions, log: Optional[Log] = 
         "num_images": n,
         "parameters": parameters,
         "kappa_0": kappa_0,
+        "external_paths": meta.get("external_paths", []),
         "kappa_source": {"kind": opts.kappa,
                          "files": [fingerprint(Path(opts.angmf_checkpoint), str(Path(opts.angmf_checkpoint).absolute()))]
                          if opts.kappa == "angmf" else []},
@@ -456,7 +525,7 @@ def precompute(data_dir: Path, options: PrecomputeOptions, log: Optional[Log] = 
         entries.append({
             "index": i, "stem": f.stem, "rgb_path": _rel(f.rgb, data_dir), "inputs": inputs[i],
             "sources": sources[i], "depth_alignment": prev.get("depth_alignment"), "key_sem": key_sem,
-            "key_photo": key_photo,
+            "key_photo": key_photo, "cameras": camera_record(meta, i, sources[i]),
             "status": "pending", "outputs": {}, "stats": {}, "warnings": [],
             "_prev": prev,
         })
@@ -549,12 +618,12 @@ def load_view(f: Frame, shape: Tuple[int, int], meta: Dict, need_normal: bool, d
 
     h, w = shape
     rgb = torch.from_numpy(load_rgb(f.rgb, shape))
-    depth = torch.from_numpy(_load_array(f.mono_depth, shape, "mono depth prior"))
+    depth = torch.from_numpy(_load_array(f.mono_depth, shape, "mono_depth_path", f"frames[{f.index}].mono_depth_path"))
     K = torch.from_numpy(f.K).float()
     c2w = torch.from_numpy(f.c2w).float()
     how = None
     if f.sensor_depth is not None:
-        sensor = torch.from_numpy(_load_array(f.sensor_depth, shape, "sensor depth"))
+        sensor = torch.from_numpy(_load_array(f.sensor_depth, shape, "sensor_depth_path", f"frames[{f.index}].sensor_depth_path"))
         ok = (sensor > 0) & (depth > 0)
         if float(ok.float().mean()) >= MIN_SENSOR_FRACTION:
             scale = P.median_scale(depth, sensor)
@@ -572,7 +641,8 @@ def load_view(f: Frame, shape: Tuple[int, int], meta: Dict, need_normal: bool, d
         if f.mono_normal is None:
             raise PrecomputeError(f"frame {f.index} ({f.rgb.name}) has no mono_normal_path; --warp plane needs "
                                   "prior normals (or use --warp depth)")
-        n = torch.from_numpy(_load_array(f.mono_normal, (3, h, w), "mono normal prior")) * 2.0 - 1.0
+        n = torch.from_numpy(_load_array(f.mono_normal, (3, h, w), "mono_normal_path",
+                                            f"frames[{f.index}].mono_normal_path")) * 2.0 - 1.0
         normal = n / n.norm(dim=0, keepdim=True).clamp_min(1e-8)
     view = P.View(P.rgb_to_gray(rgb).to(device), (depth * how["scale"]).to(device), K.to(device), c2w.to(device),
                   None if normal is None else normal.to(device))
@@ -649,7 +719,8 @@ def load_uncertainty_cache(data_dir: Path, image_filenames: Sequence[Path], heig
     fix = precompute_command(data_dir, (manifest or {}).get("parameters"))
     if manifest is None:
         raise UncertaintyCacheError(f"no SAUA uncertainty cache at {folder} ({MANIFEST_NAME} missing or unreadable); "
-                                    f"create it with: {precompute_command(data_dir)}")
+                                    f"create it with: "
+                                    f"{precompute_command(data_dir, {'output_dir': uncertainty_dir} if uncertainty_dir else None)}")
     if manifest.get("format") != CACHE_FORMAT or manifest.get("version") != CACHE_VERSION:
         raise UncertaintyCacheError(f"{folder / MANIFEST_NAME}: cache version {manifest.get('version')}, this casa-sdf "
                                     f"reads version {CACHE_VERSION}; recompute with: {fix} --force")
@@ -668,6 +739,7 @@ def load_uncertainty_cache(data_dir: Path, image_filenames: Sequence[Path], heig
         raise UncertaintyCacheError(f"{folder}: the cache is incomplete ({len(unfinished)} image(s) unfinished, first: "
                                     f"{first}); finish it with: {fix} (resumes where it stopped)")
     if check_inputs:
+        _check_cameras(manifest, wanted, entries, data_dir, folder, fix)
         checker = Fingerprinter()
         for e in manifest["images"]:
             for role, fp in e.get("inputs", {}).items():
@@ -715,10 +787,13 @@ def _read_output(folder: Path, rec: Optional[Dict], name: str, shape: Tuple[int,
 def dataset_cache(data_dir: Path, uncertainty_dir: Optional[Path] = None, check_inputs: bool = True
                   ) -> Tuple[UncertaintyCache, List[Path]]:
     """The cache of ALL images of a dataset (reports, diagnostics); returns it and the RGB paths."""
-    from casa_plugin.ns.data import read_meta
+    from casa_plugin.dataset.validate import DataFormatError, read_meta
 
     data_dir = Path(data_dir).expanduser().absolute()
-    meta = read_meta(data_dir)
+    try:
+        meta = read_meta(data_dir, allow_external_paths=True, check_files=False)
+    except DataFormatError as err:
+        raise UncertaintyCacheError(str(err)) from None
     rgbs = [data_dir / f["rgb_path"] for f in meta["frames"]]
     cache = load_uncertainty_cache(data_dir, rgbs, int(meta["height"]), int(meta["width"]), uncertainty_dir,
                                    check_inputs)

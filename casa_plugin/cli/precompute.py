@@ -64,6 +64,8 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
     p.add_argument("--output-dir", type=Path, default=None, metavar="D",
                    help="cache folder (default: DATA/casa_uncertainty)")
     p.add_argument("--force", action="store_true", help="recompute every map (and rerun AngMF)")
+    p.add_argument("--allow-external-paths", action="store_true",
+                   help="accept dataset files outside DIR (absolute or '..' paths in meta_data.json; recorded)")
     p.set_defaults(func=run)
     return p
 
@@ -82,7 +84,7 @@ def run(args: argparse.Namespace) -> int:
         kappa=args.kappa, angmf_checkpoint=args.angmf_checkpoint, kappa_dir=args.kappa_dir,
         source_views=args.source_views, warp=args.warp, occlusion_tolerance=args.occlusion_tolerance,
         device=args.device, force=args.force, output_dir=args.output_dir,
-        angmf_input_size=tuple(args.angmf_input_size),
+        angmf_input_size=tuple(args.angmf_input_size), allow_external_paths=args.allow_external_paths,
     )
     try:
         precompute(args.data, opts)

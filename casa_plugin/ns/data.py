@@ -11,7 +11,6 @@ ground-truth frame (``casa_plugin.core.frames``).
 
 from __future__ import annotations
 
-import json
 import random
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -29,70 +28,10 @@ from nerfstudio.data.scene_box import SceneBox
 from nerfstudio.plugins.registry_dataparser import DataParserSpecification
 
 from casa_plugin.core.frames import homogeneous, opencv_to_opengl_c2w
-
-
-class DataFormatError(ValueError):
-    """The dataset on disk does not match the sdfstudio layout; the message says where and how to fix."""
-
-
-def _require(condition: bool, message: str) -> None:
-    if not condition:
-        raise DataFormatError(message)
-
-
-def read_meta(data_dir: Path) -> dict:
-    """Read and validate ``meta_data.json`` (keys, shapes, referenced files exist)."""
-    meta_path = Path(data_dir) / "meta_data.json"
-    _require(meta_path.is_file(), f"{meta_path} not found: expected an sdfstudio-layout dataset "
-             f"(create one with `casa synth --output {data_dir}`)")
-    try:
-        meta = json.loads(meta_path.read_text())
-    except json.JSONDecodeError as err:
-        raise DataFormatError(f"{meta_path} is not valid JSON: {err}") from err
-    for key in ("height", "width", "frames", "scene_box"):
-        _require(key in meta, f"{meta_path}: missing top-level key '{key}'")
-    _require(len(meta["frames"]) > 0, f"{meta_path}: 'frames' is empty")
-    model = meta.get("camera_model", "OPENCV")
-    _require(model in ("OPENCV", "PINHOLE"), f"{meta_path}: camera_model '{model}' unsupported (OPENCV pinhole only)")
-    for i, frame in enumerate(meta["frames"]):
-        for key in ("rgb_path", "camtoworld", "intrinsics"):
-            _require(key in frame, f"{meta_path}: frames[{i}] has no '{key}'")
-        _require(np.asarray(frame["camtoworld"]).shape == (4, 4), f"{meta_path}: frames[{i}].camtoworld is not 4x4")
-        _require(np.asarray(frame["intrinsics"]).shape in ((4, 4), (3, 3)),
-                 f"{meta_path}: frames[{i}].intrinsics is not 3x3/4x4")
-        for key in ("rgb_path", "mono_depth_path", "mono_normal_path", "sensor_depth_path"):
-            if key in frame:
-                path = Path(data_dir) / frame[key]
-                _require(path.is_file(), f"{meta_path}: frames[{i}].{key} -> {path} does not exist")
-    if "worldtogt" in meta:
-        _require(np.asarray(meta["worldtogt"]).shape == (4, 4), f"{meta_path}: worldtogt is not 4x4")
-    return meta
-
-
-def read_pairs(data_dir: Path, meta: dict) -> Optional[List[List[int]]]:
-    """Neighbouring source views per image from ``meta['pairs']``.
-
-    Accepts a file name (text, one line per image: ``ref src1 src2 ...``) or an inline
-    list of lists. Returns ``pairs[ref] = [src, ...]`` or None when absent.
-    """
-    pairs = meta.get("pairs")
-    if pairs is None:
-        return None
-    num = len(meta["frames"])
-    result: List[List[int]] = [[] for _ in range(num)]
-    if isinstance(pairs, str):
-        path = Path(data_dir) / pairs
-        _require(path.is_file(), f"meta_data.json: pairs -> {path} does not exist")
-        rows = [line.split() for line in path.read_text().splitlines() if line.strip()]
-        parsed = [[int(v) for v in row] for row in rows]
-        for row in parsed:
-            result[row[0]] = row[1:]
-    else:
-        for ref, row in enumerate(pairs):
-            result[ref] = [int(v) for v in row]
-    for ref, row in enumerate(result):
-        _require(all(0 <= v < num and v != ref for v in row), f"pairs: row {ref} has an invalid source index {row}")
-    return result
+# the validator is shared with `casa precompute` and `casa eval` (no nerfstudio there); the
+# names DataFormatError, read_meta and read_pairs stay importable from here
+from casa_plugin.dataset.validate import (DataFormatError, _require, dataset_path, load_prior,  # noqa: F401
+                                          read_meta, read_pairs)
 
 
 @dataclass
@@ -110,6 +49,8 @@ class CasaDataParserConfig(DataParserConfig):
     """Extra scale applied to the data frame (recorded as dataparser_scale)."""
     eval_every: int = 8
     """Every k-th training image is also used for evaluation renders (reconstruction trains on all views)."""
+    allow_external_paths: bool = False
+    """Accept rgb/prior paths that are absolute or leave the dataset root with '..' (they are listed on stderr)."""
 
 
 @dataclass
@@ -120,7 +61,7 @@ class CasaDataParser(DataParser):
 
     def _generate_dataparser_outputs(self, split: str = "train", **kwargs) -> DataparserOutputs:
         data_dir = Path(self.config.data)
-        meta = read_meta(data_dir)
+        meta = read_meta(data_dir, allow_external_paths=self.config.allow_external_paths)
         num = len(meta["frames"])
         indices = list(range(num)) if split == "train" else list(range(0, num, max(1, self.config.eval_every)))
 
@@ -157,11 +98,11 @@ class CasaDataParser(DataParser):
         def paths(key: str) -> Optional[List[Path]]:
             if not all(key in f for f in frames):
                 return None
-            return [data_dir / f[key] for f in frames]
+            return [dataset_path(data_dir, f[key], key, True) for f in frames]
 
         worldtogt = homogeneous(meta.get("worldtogt", np.eye(4)))
         return DataparserOutputs(
-            image_filenames=[data_dir / f["rgb_path"] for f in frames],
+            image_filenames=[dataset_path(data_dir, f["rgb_path"], "rgb_path", True) for f in frames],
             cameras=cameras,
             scene_box=SceneBox(aabb=aabb),
             dataparser_transform=torch.eye(4)[:3, :],
@@ -175,7 +116,8 @@ class CasaDataParser(DataParser):
                 "camera_rotations_opencv": torch.tensor(c2w_opencv[:, :3, :3], dtype=torch.float32),
                 "worldtogt": worldtogt.tolist(),
                 "image_indices": indices,
-                "pairs": read_pairs(data_dir, meta),
+                "pairs": read_pairs(data_dir, meta, allow_external_paths=self.config.allow_external_paths),
+                "external_paths": meta["external_paths"],
                 "depth_scale_to_field": scale,
                 # R of CALADT: the scene's bounding-sphere radius in the field frame
                 "scene_radius": float(meta["scene_box"]["radius"]) * scale if "radius" in meta["scene_box"] else None,
@@ -207,26 +149,24 @@ class CasaSDFDataset(InputDataset):
         self.rotations = self.metadata["camera_rotations_opencv"]
         self.depth_scale_to_field = float(self.metadata.get("depth_scale_to_field", 1.0))
 
-    def _load_map(self, path: Path, expected_shape: tuple) -> np.ndarray:
-        array = np.load(path, allow_pickle=False)
-        _require(array.shape == expected_shape,
-                 f"{path}: shape {array.shape}, expected {expected_shape} (image height/width from meta_data.json)")
-        bad = int((~np.isfinite(array)).sum())
-        _require(bad == 0, f"{path}: {bad} NaN/Inf values; fix or regenerate this prior map")
-        return array.astype(np.float32)
+    def _load_map(self, path: Path, key: str, expected_shape: tuple, idx: int) -> np.ndarray:
+        """A prior array, validated (header, dtype, shape, finite, normal range); errors name the frame."""
+        frame = self.metadata.get("image_indices", None)
+        frame = frame[idx] if frame is not None else idx
+        return load_prior(path, key, expected_shape, f"frames[{frame}].{key}")
 
     def get_metadata(self, data: Dict) -> Dict:
         idx = data["image_idx"]
         h, w = int(self.cameras.height[idx]), int(self.cameras.width[idx])
         out: Dict[str, Tensor] = {}
         if self.depth_filenames is not None:
-            out["depth"] = torch.from_numpy(self._load_map(self.depth_filenames[idx], (h, w)))
+            out["depth"] = torch.from_numpy(self._load_map(self.depth_filenames[idx], "mono_depth_path", (h, w), idx))
         if self.normal_filenames is not None:
-            normal = self._load_map(self.normal_filenames[idx], (3, h, w)) * 2.0 - 1.0  # Omnidata storage
+            normal = self._load_map(self.normal_filenames[idx], "mono_normal_path", (3, h, w), idx) * 2.0 - 1.0  # Omnidata storage
             n = torch.nn.functional.normalize(torch.from_numpy(normal).reshape(3, -1), p=2, dim=0)
             out["normal"] = (self.rotations[idx] @ n).permute(1, 0).reshape(h, w, 3)
         if self.sensor_depth_filenames is not None:
-            depth = self._load_map(self.sensor_depth_filenames[idx], (h, w))
+            depth = self._load_map(self.sensor_depth_filenames[idx], "sensor_depth_path", (h, w), idx)
             out["sensor_depth"] = torch.from_numpy(depth * self.depth_scale_to_field)
         return out
 
