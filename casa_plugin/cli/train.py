@@ -27,6 +27,8 @@ def add_parser(subparsers) -> None:
     p.add_argument("--output-dir", type=Path, default=Path("outputs"), help="nerfstudio output dir (default: %(default)s)")
     p.add_argument("--experiment-name", default=None, help="experiment name (default: the data folder name)")
     p.add_argument("--timestamp", default="run", help="run folder name under OUT/<experiment>/<method>/ (default: %(default)s)")
+    p.add_argument("--allow-external-paths", action="store_true",
+                   help="accept dataset files outside --data (absolute or '..' paths in meta_data.json; listed)")
     p.add_argument("ns_train_args", nargs=argparse.REMAINDER, help="after '--': extra ns-train flags, override the recipe")
     p.set_defaults(func=run)
 
@@ -57,6 +59,24 @@ def build_config(method: str, argv: List[str]):
     return tyro.cli(tyro.conf.FlagConversionOff[type(default)], default=default, args=argv)
 
 
+def validate_training_data(config) -> None:
+    """Validate the dataset a parsed TrainerConfig reads (cameras, images, priors, pairs, paths)."""
+    from casa_plugin.cli import CasaError
+    from casa_plugin.dataset.validate import DataFormatError, validate_dataset
+    from casa_plugin.ns.data import CasaDataParserConfig
+
+    datamanager = config.pipeline.datamanager
+    parser = datamanager.dataparser
+    if not isinstance(parser, CasaDataParserConfig):
+        return
+    data = getattr(datamanager, "data", None) or parser.data
+    try:
+        validate_dataset(Path(data), allow_external_paths=parser.allow_external_paths,
+                         include_mono_prior=parser.include_mono_prior)
+    except DataFormatError as err:
+        raise CasaError(str(err)) from None
+
+
 def run(args) -> int:
     from casa_plugin.cli import CasaError
     from casa_plugin.recipes import available_recipes, load_recipe, recipe_flags
@@ -74,10 +94,15 @@ def run(args) -> int:
     extra = list(args.ns_train_args)
     if extra and extra[0] == "--":
         extra = extra[1:]
+    if args.allow_external_paths:
+        extra = ["--pipeline.datamanager.dataparser.allow-external-paths", "True"] + extra
     argv = trainer_argv(args.method, args.recipe, args.data, args.output_dir, args.experiment_name,
                         args.timestamp, extra)
     print(f"casa train: ns-train {args.method} {' '.join(argv)}", flush=True)
     config = build_config(args.method, argv)
+    # the whole dataset is checked here, before nerfstudio prints the config: a bad camera, image
+    # or prior is one line (and exit status 2), not a traceback after the config dump
+    validate_training_data(config)
     from nerfstudio.scripts.train import main as ns_train_main
 
     ns_train_main(config)

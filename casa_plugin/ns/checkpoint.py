@@ -1,8 +1,9 @@
 """Load a trained casa pipeline from nerfstudio's ``config.yml`` and its latest checkpoint.
 
 Like nerfstudio's ``eval_setup`` but: the device is chosen here (CPU when CUDA is absent,
-whatever the training machine was), the checkpoint is read with
-``torch.load(weights_only=True)``, and failures say which file and what to do.
+whatever the training machine was), the checkpoint is the newest readable one, read with
+``torch.load(weights_only=True)``, a checkpoint with NaN/Inf parameters is refused, and
+failures say which file and what to do.
 """
 
 from __future__ import annotations
@@ -43,23 +44,23 @@ class LoadedRun:
 
 
 def _load_checkpoint(path: Path, device: str) -> dict:
-    """``torch.load(weights_only=True)``; checkpoints written with nerfstudio's own cosine
-    scheduler hold numpy float scalars in the scheduler state, so those two data-only numpy
-    types (and nothing else) are allow-listed for them."""
-    import pickle
+    """``torch.load(weights_only=True)`` of one checkpoint (numpy scalars of nerfstudio's own
+    scheduler allow-listed; see ``casa_plugin.ns.trainer.load_state``)."""
+    from casa_plugin.ns.trainer import load_state
 
-    try:
-        return torch.load(path, map_location=device, weights_only=True)
-    except pickle.UnpicklingError:
-        numpy_scalar_types = [np.core.multiarray.scalar, np.dtype, type(np.dtype(np.float64))]
-        with torch.serialization.safe_globals(numpy_scalar_types):
-            return torch.load(path, map_location=device, weights_only=True)
+    return load_state(path, device)
 
 
 def load_run(config_path: Path, device: Optional[str] = None) -> LoadedRun:
+    """The run's pipeline with its newest READABLE checkpoint (unreadable newer ones are named in a
+    warning on stderr). Refused with a CheckpointError: no config, no checkpoint, none readable, or
+    a checkpoint with NaN/Inf parameters (a diverged run)."""
     import yaml
 
     from nerfstudio.engine.trainer import TrainerConfig
+
+    from casa_plugin.dataset.validate import DataFormatError
+    from casa_plugin.ns.trainer import newest_readable_checkpoint, non_finite_tensors
 
     config_path = Path(config_path)
     if not config_path.is_file():
@@ -72,16 +73,25 @@ def load_run(config_path: Path, device: Optional[str] = None) -> LoadedRun:
     ckpt_dir = config_path.parent / config.relative_model_dir
     if not ckpt_dir.is_dir():
         ckpt_dir = config.get_checkpoint_dir()
-    ckpts = sorted(ckpt_dir.glob("step-*.ckpt")) if ckpt_dir.is_dir() else []
-    if not ckpts:
-        raise CheckpointError(f"no checkpoint (step-*.ckpt) in {ckpt_dir}: training has not saved one yet")
     device = device or ("cuda" if torch.cuda.is_available() else "cpu")
+    try:
+        ckpt, state = newest_readable_checkpoint(ckpt_dir, device)
+    except (FileNotFoundError, ValueError) as err:
+        raise CheckpointError(str(err)) from None
+    bad = non_finite_tensors(state["pipeline"])
+    if bad:
+        total = sum(n for _, n in bad)
+        raise CheckpointError(f"{ckpt} has {total} NaN/Inf values in {len(bad)} parameter tensor(s) (first: "
+                              f"{bad[0][0]}): the run diverged, there is no surface to extract; retrain (casa's trainer "
+                              "stops at the first non-finite loss and names it)")
     config.machine.device_type = "cuda" if device.startswith("cuda") else "cpu"
-    pipeline = config.pipeline.setup(device=device, test_mode="inference")
+    try:
+        pipeline = config.pipeline.setup(device=device, test_mode="inference")
+    except DataFormatError as err:
+        raise CheckpointError(f"the run's dataset: {err}") from None
     pipeline.eval()
-    state = _load_checkpoint(ckpts[-1], device)
     if hasattr(pipeline.model, "set_total_steps"):  # tau = step / max_num_iterations (CALADT's gate)
         pipeline.model.set_total_steps(config.max_num_iterations)
     pipeline.load_pipeline(state["pipeline"], state["step"])
-    return LoadedRun(config=config, pipeline=pipeline, step=int(state["step"]), checkpoint=ckpts[-1],
+    return LoadedRun(config=config, pipeline=pipeline, step=int(state["step"]), checkpoint=ckpt,
                      max_num_iterations=int(config.max_num_iterations))

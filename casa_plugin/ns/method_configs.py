@@ -27,6 +27,7 @@ from casa_plugin.ns.casa_sdf import CasaSDFModelConfig
 from casa_plugin.ns.model import CasaMonoSDFModelConfig
 from casa_plugin.ns.uncertainty import CasaUncertaintyDataManagerConfig
 from casa_plugin.ns.schedulers import WarmupCosineSchedulerConfig
+from casa_plugin.ns.trainer import CasaTrainer
 
 #: the paper's schedule: warm-up to 5e-4 over 5k steps, cosine to 2.5e-5 (= 0.05 x 5e-4) at 240k
 PAPER_MAX_STEPS = 240_000
@@ -40,6 +41,8 @@ def default_device() -> str:
 def monosdf_trainer_config(method_name: str = "casa-monosdf", model: Optional[CasaMonoSDFModelConfig] = None) -> TrainerConfig:
     """The full TrainerConfig with the paper recipe (the baseline's model unless ``model`` is given)."""
     return TrainerConfig(
+        # non-finite checks, atomic checkpoints, resume from the newest readable one (casa_plugin.ns.trainer)
+        _target=CasaTrainer,
         method_name=method_name,
         steps_per_eval_image=5000,
         steps_per_eval_batch=5000,
