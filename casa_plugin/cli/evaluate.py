@@ -60,6 +60,8 @@ def add_parser(subparsers) -> None:
                    help="folder for error_map.ply / error_map.png (and regions.png with --regions)")
     p.add_argument("--mesh-frame", choices=["gt", "normalized"], default="gt",
                    help="frame of --mesh: gt (metric, default) or normalized (mapped with --data's worldtogt)")
+    p.add_argument("--allow-external-paths", action="store_true",
+                   help="accept --data files outside the dataset root (absolute or '..' paths in meta_data.json)")
     p.add_argument("--name", default=None, help="method name in the markdown row (default: the mesh file stem)")
     p.add_argument("--output", type=Path, required=True, help="metrics JSON (the .md row goes next to it)")
     p.set_defaults(func=run)
@@ -74,7 +76,10 @@ def _load_mesh(path: Path, role: str):
     if not path.is_file():
         raise CasaError(f"{role} mesh {path} does not exist")
     try:
-        geom = trimesh.load(path, process=False, force="mesh")
+        # no force="mesh": that turns a vertices-only PLY (a point cloud) into an empty mesh
+        geom = trimesh.load(path, process=False)
+        if isinstance(geom, trimesh.Scene):
+            geom = geom.dump(concatenate=True) if geom.geometry else trimesh.Trimesh()
     except Exception as err:  # noqa: BLE001 - any parse failure is the user's file
         raise CasaError(f"cannot read {role} mesh {path}: {err}") from err
     vertices = np.asarray(getattr(geom, "vertices", np.zeros((0, 3))), dtype=np.float64)
@@ -93,6 +98,22 @@ def _load_mesh(path: Path, role: str):
     return vertices, faces
 
 
+def check_parameters(args) -> None:
+    """Refuse numeric flags that are not finite or out of range (one line each)."""
+    import math
+
+    from casa_plugin.cli import CasaError
+
+    positive = {"--threshold": args.threshold, "--downsample": args.downsample, "--num-samples": args.num_samples,
+                "--tsdf-voxel": args.tsdf_voxel, "--tsdf-trunc": args.tsdf_trunc,
+                "--tsdf-depth-trunc": args.tsdf_depth_trunc, "--render-scale": args.render_scale}
+    for flag, value in positive.items():
+        if not (math.isfinite(value) and value > 0):
+            raise CasaError(f"{flag} must be a finite number > 0, got {value}")
+    if not (math.isfinite(args.depth_tolerance) and args.depth_tolerance >= 0):
+        raise CasaError(f"--depth-tolerance must be a finite number >= 0, got {args.depth_tolerance}")
+
+
 def run(args) -> int:
     import numpy as np
 
@@ -101,6 +122,7 @@ def run(args) -> int:
     from casa_plugin.core.evaluation import (FrameError, check_mesh_frame, cull_mesh, evaluate_meshes,
                                              markdown_row)
 
+    check_parameters(args)
     timings = {}
     t0 = time.time()
     pred_v, pred_f = _load_mesh(args.mesh, "predicted")
@@ -114,7 +136,7 @@ def run(args) -> int:
     views, worldtogt = None, None
     if args.data is not None:
         try:
-            views, worldtogt = culling.load_views(args.data)
+            views, worldtogt = culling.load_views(args.data, allow_external_paths=args.allow_external_paths)
         except (FileNotFoundError, ValueError, KeyError) as err:
             raise CasaError(f"--data {args.data}: {err}") from err
     try:
@@ -122,8 +144,17 @@ def run(args) -> int:
     except FrameError as err:
         raise CasaError(str(err)) from err
 
-    cull = args.cull
     notes = []
+    for warning in frame_info.get("warnings", []):
+        print(f"casa eval: warning: {warning}")
+        notes.append(f"warning: {warning}")
+    diagonal = float(np.linalg.norm(np.ptp(gt_v, axis=0)))
+    if args.threshold > diagonal:
+        warning = (f"--threshold {args.threshold} m exceeds the GT's bounding-box diagonal ({diagonal:.3g} m): every "
+                   "point counts as a match (metres expected; the protocols use 0.05)")
+        print(f"casa eval: warning: {warning}")
+        notes.append(f"warning: {warning}")
+    cull = args.cull
     if cull is None:
         cull = DEFAULT_CULL[args.protocol] if views is not None else "none"
         if views is None:
@@ -137,7 +168,11 @@ def run(args) -> int:
     t0 = time.time()
     render_views = None
     if cull == "refuse" and args.render_scale != 1.0:
-        render_views, _ = culling.load_views(args.data, scale=args.render_scale)
+        try:
+            render_views, _ = culling.load_views(args.data, scale=args.render_scale,
+                                                 allow_external_paths=args.allow_external_paths)
+        except ValueError as err:
+            raise CasaError(f"--render-scale {args.render_scale}: {err}") from err
     cull_kwargs = dict(depth_tolerance=args.depth_tolerance, voxel=args.tsdf_voxel, trunc=args.tsdf_trunc,
                        depth_trunc=args.tsdf_depth_trunc, render_views=render_views,
                        interpolation=args.tsdf_depth_read)

@@ -23,7 +23,6 @@ metric pose is ``[R0 R | worldtogt(c)]`` and metric depth = normalised depth x s
 
 from __future__ import annotations
 
-import json
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Dict, List, Optional, Sequence, Tuple
@@ -51,11 +50,13 @@ class View:
 
     def load_depth(self) -> np.ndarray:
         """Metric z-depth (H,W) float32; 0 where missing or non-finite."""
+        from casa_plugin.dataset.validate import check_prior_header
+
         if self.depth_path is None:
             raise ValueError("this view has no sensor depth")
-        depth = np.load(self.depth_path).astype(np.float32)
-        if depth.shape != (self.height, self.width):
-            raise ValueError(f"{self.depth_path}: depth of shape {depth.shape}, expected {(self.height, self.width)}")
+        # header first (file type, float dtype, shape, truncation), then the data, never a pickle
+        check_prior_header(Path(self.depth_path), "sensor_depth_path", (self.height, self.width), "sensor depth")
+        depth = np.load(self.depth_path, allow_pickle=False).astype(np.float32)
         depth = np.where(np.isfinite(depth), depth, 0.0) * self.depth_scale
         return depth.astype(np.float32)
 
@@ -75,7 +76,8 @@ def similarity_parts(worldtogt: np.ndarray) -> Tuple[float, np.ndarray, np.ndarr
     return float(sigma), r0, m[:3, 3].copy()
 
 
-def load_views(data_dir: Path, scale: float = 1.0) -> Tuple[List[View], np.ndarray]:
+def load_views(data_dir: Path, scale: float = 1.0, allow_external_paths: bool = False
+               ) -> Tuple[List[View], np.ndarray]:
     """Training views of an sdfstudio-layout dataset, in the metric GT frame.
 
     Args:
@@ -83,12 +85,17 @@ def load_views(data_dir: Path, scale: float = 1.0) -> Tuple[List[View], np.ndarr
         scale: image resolution factor (intrinsics and size scaled; used to render depth
             finer than the training images). Sensor depth keeps its own resolution (scale 1).
     Returns (views, worldtogt (4,4); identity when the dataset has none).
+
+    The dataset goes through the shared validator (``casa_plugin.dataset.validate``: cameras,
+    image sizes, file headers, paths; ``DataFormatError``, a ValueError). Image sides, scaled,
+    are at most ``MAX_IMAGE_SIDE``: they size every buffer of the culling paths.
     """
+    from casa_plugin.dataset.validate import MAX_IMAGE_SIDE, dataset_path, read_meta
+
     data_dir = Path(data_dir)
-    meta_path = data_dir / "meta_data.json"
-    if not meta_path.is_file():
-        raise FileNotFoundError(f"{meta_path} not found (expected an sdfstudio-layout dataset)")
-    meta = json.loads(meta_path.read_text())
+    if not (data_dir / "meta_data.json").is_file():
+        raise FileNotFoundError(f"{data_dir / 'meta_data.json'} not found (expected an sdfstudio-layout dataset)")
+    meta = read_meta(data_dir, allow_external_paths=allow_external_paths)
     worldtogt = np.asarray(meta.get("worldtogt", np.eye(4)), dtype=np.float64)
     sigma, r0, t0 = similarity_parts(worldtogt)
     height, width = int(meta["height"]), int(meta["width"])
@@ -103,9 +110,13 @@ def load_views(data_dir: Path, scale: float = 1.0) -> Tuple[List[View], np.ndarr
         if scale != 1.0:
             k[:2] *= scale
             h, w = int(round(h * scale)), int(round(w * scale))
+        if not (0 < h <= MAX_IMAGE_SIDE and 0 < w <= MAX_IMAGE_SIDE):
+            raise ValueError(f"{data_dir / 'meta_data.json'}: rendering {w}x{h} pixels per view exceeds "
+                             f"{MAX_IMAGE_SIDE} per side (image size x render scale); use a smaller --render-scale")
         depth = frame.get("sensor_depth_path")
-        views.append(View(cam_to_world=pose, intrinsics=k, height=h, width=w,
-                          depth_path=(data_dir / depth) if depth else None, depth_scale=sigma))
+        depth_path = dataset_path(data_dir, depth, "sensor_depth_path", True) if depth else None
+        views.append(View(cam_to_world=pose, intrinsics=k, height=h, width=w, depth_path=depth_path,
+                          depth_scale=sigma))
     return views, worldtogt
 
 

@@ -121,6 +121,16 @@ def replica_protocol(pred_vertices: np.ndarray, pred_faces: np.ndarray, gt_verti
     return metrics, points
 
 
+#: without --data, a prediction whose largest extent differs from the GT's by more than this factor
+#: (either way) gets a frame warning
+FRAME_WARN_RATIO = 1.5
+
+
+def _extent(v: np.ndarray) -> float:
+    lo, hi = _bbox(v)
+    return float(np.max(hi - lo))
+
+
 def _bbox(v: np.ndarray) -> Tuple[np.ndarray, np.ndarray]:
     return np.min(v, axis=0), np.max(v, axis=0)
 
@@ -191,6 +201,14 @@ def check_mesh_frame(pred_vertices: np.ndarray, gt_vertices: np.ndarray, mesh_fr
                              "GT frame when worldtogt (MonoSDF's scale_mat) was applied; re-export it without that step")
         vertices = np.asarray(pred_vertices, dtype=np.float64)
         info["applied"] = "none"
+        if sigma is None:
+            # without the dataset's worldtogt the double-transform and missing-transform cases cannot be
+            # refused; a size mismatch well beyond a reconstruction's (e.g. 1.65x or 1/1.65x, the scale of
+            # `casa synth`'s tiny scene) is still worth a warning
+            ratio = _extent(vertices) / max(_extent(gt_vertices), 1e-12)
+            if abs(np.log(ratio)) > np.log(FRAME_WARN_RATIO):
+                info["warnings"] = [f"the mesh's extent is {ratio:.3g}x the GT's: if worldtogt was applied twice or "
+                                    "not at all, the metrics are meaningless; pass --data DIR to check the frame"]
     else:
         raise ValueError(f"mesh_frame must be 'gt' or 'normalized', got {mesh_frame!r}")
     lo, hi = _bbox(vertices)
