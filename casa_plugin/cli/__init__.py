@@ -16,6 +16,8 @@ from typing import List, Optional
 #: subcommand modules, in the order ``casa --help`` lists them
 SUBCOMMANDS = [
     "casa_plugin.cli.synth",
+    "casa_plugin.cli.convert",
+    "casa_plugin.cli.priors",
     "casa_plugin.cli.precompute",
     "casa_plugin.cli.train",
     "casa_plugin.cli.extract_mesh",
