@@ -50,12 +50,14 @@ def assert_identical(a, b):
         assert torch.equal(outs_a[k], outs_b[k]), k
 
 
+# the cpu recipe (what the harness starts from) uses the host's forms; the paper's must be set explicitly
 HOST_FORMS = ["--pipeline.model.normal-loss", "l1-cos", "--pipeline.model.depth-loss", "scale-shift"]
+PAPER_FORMS = ["--pipeline.model.normal-loss", "cosine", "--pipeline.model.depth-loss", "median-l1"]
 
 
 @pytest.mark.parametrize("extra, loss_forms", [
-    (["--pipeline.model.caladt.lambda-h", "0.0"], []),
-    ([], []),
+    (["--pipeline.model.caladt.lambda-h", "0.0"], PAPER_FORMS),
+    ([], PAPER_FORMS),
     (["--pipeline.model.caladt.lambda-h", "0.0"], HOST_FORMS),
 ])
 def test_caladt_off_recovers_the_baseline_bit_for_bit(tiny_dataset, tmp_path, extra, loss_forms):
@@ -204,3 +206,103 @@ def test_curvature_run_logs_its_mean_near_surface_xi(tiny_dataset, tmp_path):
     # consistent with the rendered modulation: Psi = 1 + xi^2 per sample, so mean xi^2 <= mean xi
     psi = outputs["sharpness"] / field.deviation_network.get_variance()
     assert float((psi - 1).mean()) <= stats["xi_mean"] + 1e-6
+
+
+@pytest.mark.slow
+def test_angmf_signal_renders_eval_images_after_the_gate_opens(tiny_with_caches, tmp_path):
+    """The gate opens at tau = 0; nerfstudio renders an eval image at step 10 (the camera carries its
+    U_sem map), and `casa report sharpness` (mesh vertices: no pixel, xi = 0 with a warning) works."""
+    import json
+
+    from nerfstudio.scripts.train import main as ns_train_main
+
+    from casa_plugin.cli import main as casa_main
+
+    argv = trainer_argv("casa-sdf", "cpu", tiny_with_caches, tmp_path / "out", "tiny", "angmf",
+                        FLAGS[:6] + ["--max-num-iterations", "12", "--steps-per-save", "12",
+                                     "--steps-per-eval-image", "10", "--steps-per-eval-batch", "100",
+                                     "--steps-per-eval-all-images", "1000",
+                                     "--pipeline.model.eval-num-rays-per-chunk", "4096",
+                                     "--pipeline.model.saua.schedule", "static-threshold",
+                                     "--pipeline.model.caladt.signal", "angmf", "--pipeline.model.caladt.band-m", "10.0",
+                                     "--pipeline.model.caladt.tau-0", "0.0", "--pipeline.model.caladt.tau-1", "0.01"])
+    config = build_config("casa-sdf", argv)
+    ns_train_main(config)
+    config_path = config.get_base_dir() / "config.yml"
+    assert sorted(p.name for p in (config.get_base_dir() / "nerfstudio_models").glob("*.ckpt"))
+
+    # the camera render of an eval image uses the image's U_sem (not the xi = 0 fallback)
+    from casa_plugin.ns.checkpoint import load_run
+
+    run = load_run(config_path, device="cpu")
+    model = run.pipeline.model
+    model.field.set_progress(1.0)
+    camera = run.pipeline.datamanager.eval_dataset.cameras[0:1]
+    h, w = int(camera.height), int(camera.width)
+    from casa_plugin.ns.uncertainty import attach_camera_u_sem
+
+    attach_camera_u_sem(camera, torch.full((h, w), 0.8))
+    with_map = model.get_outputs_for_camera(camera)
+    without = model.get_outputs_for_camera(run.pipeline.datamanager.eval_dataset.cameras[0:1])
+    inv_s = float(model.field.deviation_network.get_variance())
+    assert float(with_map["sharpness"].max()) > inv_s * 1.5  # Psi = 1 + 0.8^2 near the surface
+    assert float(without["sharpness"].max()) <= inv_s * (1 + 1e-4)  # no map: xi = 0, the global sharpness
+
+    out = tmp_path / "sharpness.png"
+    assert casa_main(["report", "sharpness", "--load-config", str(config_path), "--resolution", "32",
+                      "--output", str(out)]) == 0
+    assert json.loads(out.with_suffix(".json").read_text())["num_vertices"] > 0
+
+
+@pytest.mark.parametrize("loss_forms", [PAPER_FORMS, HOST_FORMS], ids=["paper-forms", "host-forms"])
+def test_lambda_h_zero_trains_the_baseline_bit_for_bit(tiny_dataset, tmp_path, loss_forms):
+    """24 optimiser steps of casa-monosdf and of casa-sdf (lambda_H = 0, static w = 1) from the same seed,
+    through the whole gate ramp (tau = step / 24 passes tau_1 = 0.6): every parameter is bit-identical."""
+    steps = ["--max-num-iterations", "24", "--optimizers.fields.scheduler.max-steps", "24"]
+    base = harness("casa-monosdf", tiny_dataset, tmp_path, loss_forms + steps)
+    full = harness("casa-sdf", tiny_dataset, tmp_path, loss_forms + steps + ["--pipeline.model.caladt.lambda-h", "0.0"])
+    assert base.config.pipeline.model.normal_loss == loss_forms[1]  # the forms under test are really in use
+    assert full.config.pipeline.model.depth_loss == loss_forms[3]
+    for step in range(24):
+        seed_everything(step)
+        loss_base = base.step(step)
+        seed_everything(step)
+        loss_full = full.step(step)
+        assert loss_base.loss_dict == loss_full.loss_dict, step
+    assert full.pipeline.model.field.gate == 1.0  # tau = 23/24 > tau_1: the gate is fully open
+    params_base = dict(base.pipeline.model.named_parameters())
+    params_full = dict(full.pipeline.model.named_parameters())
+    assert params_base.keys() == params_full.keys() and len(params_base) > 10
+    for name, value in params_base.items():
+        assert torch.equal(value, params_full[name]), name
+    # and the run really moved the parameters (the comparison is not between two initial states)
+    fresh = harness("casa-monosdf", tiny_dataset, tmp_path, loss_forms + steps)
+    assert any(not torch.equal(p, params_base[n]) for n, p in fresh.pipeline.model.named_parameters())
+
+
+@pytest.mark.parametrize("schedule", ["static-threshold", "inverse-uncertainty"])
+def test_static_schedules_against_a_hand_written_loss(tiny_with_caches, tmp_path, schedule):
+    """loss = lambda_n mean(w L_n) + lambda_d mean(w L_d) on a fixed batch, with w, L_n = |1 - n.N| and
+    L_d = |s D_hat - D| (s = median(D) / median(D_hat) over the batch's one image) written out here."""
+    full = harness("casa-sdf", tiny_with_caches, tmp_path, PAPER_FORMS + [
+        "--pipeline.model.saua.schedule", schedule, "--pipeline.model.caladt.lambda-h", "0.0",
+        "--pipeline.model.mono-normal-loss-mult", "0.7", "--pipeline.model.mono-depth-loss-mult", "0.3"])
+    model = full.pipeline.model
+    model.update_to_step(40)
+    seed_everything(5)
+    ray_bundle, batch = full.pipeline.datamanager.next_train(40)
+    outputs = model(ray_bundle)
+    losses = model.get_loss_dict(outputs, batch)
+
+    u = torch.maximum(batch["u_sem"], batch["u_photo"])
+    w = (u < 0.5).float() if schedule == "static-threshold" else 1.0 - u
+    n = torch.nn.functional.normalize(outputs["normal"], dim=-1)
+    n_hat = torch.nn.functional.normalize(batch["normal"], dim=-1)
+    l_n = (1.0 - (n * n_hat).sum(-1)).abs()
+    assert batch["indices"][:, 0].unique().numel() == 1  # one image per batch (the paper's median scaling)
+    d, d_hat = outputs["depth"].reshape(-1), batch["depth"].reshape(-1)
+    s = d.detach().median() / d_hat.median()
+    l_d = (s * d_hat - d).abs()
+    assert torch.allclose(losses["normal_loss"], 0.7 * (w * l_n).mean(), rtol=1e-6, atol=0)
+    assert torch.allclose(losses["depth_loss"], 0.3 * (w * l_d).mean(), rtol=1e-6, atol=0)
+    assert 0 < float(w.mean()) < 1  # the weights are not trivially 0 or 1 here

@@ -17,6 +17,7 @@ from pathlib import Path
 from typing import Dict, List, Literal, Optional, Type, Union
 
 import numpy as np
+import torch
 from torch import Tensor
 
 from nerfstudio.engine.callbacks import TrainingCallback, TrainingCallbackAttributes, TrainingCallbackLocation
@@ -132,6 +133,24 @@ class CasaSDFModel(CasaMonoSDFModel):
                                               update_every_num_iters=self.config.saua.histogram_every,
                                               func=self._log_weight_histogram))
         return callbacks
+
+    @torch.no_grad()
+    def get_outputs_for_camera(self, camera, obb_box=None):
+        """The host's camera render, with the camera's cached U_sem map (when the datamanager attached one)
+        on the ray bundle, so that CALADT's 'angmf' signal has its per-ray xi on eval images too."""
+        from casa_plugin.ns.uncertainty import CAMERA_U_SEM
+
+        metadata = dict(camera.metadata or {})
+        u_sem = metadata.pop(CAMERA_U_SEM, None)
+        if u_sem is not None:
+            camera.metadata = metadata or None  # generate_rays must not index the image map per ray
+        bundle = camera.generate_rays(camera_indices=0, keep_shape=True, obb_box=obb_box)
+        if u_sem is not None:
+            height, width = bundle.shape[:2]
+            if tuple(u_sem.shape[-2:]) != (height, width):
+                raise ValueError(f"U_sem map {tuple(u_sem.shape)} does not match the camera's {height}x{width} pixels")
+            bundle.metadata = {**(bundle.metadata or {}), "u_sem": u_sem.reshape(height, width, 1).to(bundle.origins)}
+        return self.get_outputs_for_camera_ray_bundle(bundle)
 
     # ------------------------------------------------------------------ SAUA
 

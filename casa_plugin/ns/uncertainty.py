@@ -30,6 +30,8 @@ from torch import Tensor
 from casa_plugin.ns.datamanager import CasaDataManager, CasaDataManagerConfig
 
 UNCERTAINTY_KEYS = ("u_sem", "u_photo")
+#: camera-metadata key of a whole image's U_sem map (see attach_camera_u_sem)
+CAMERA_U_SEM = "casa_u_sem_image"
 
 
 class CasaUncertaintyDataManager(CasaDataManager):
@@ -131,7 +133,16 @@ class CasaUncertaintyDataManager(CasaDataManager):
         camera, batch = super().next_eval_image(step)
         if self._maps:
             batch.update(self.image_maps(batch["image_idx"], "eval"))
+            attach_camera_u_sem(camera, batch["u_sem"])
         return camera, batch
+
+
+def attach_camera_u_sem(camera, u_sem: Tensor) -> None:
+    """Let a one-camera render carry its image's (H, W) U_sem map (CALADT's 'angmf' signal needs it per ray).
+
+    Stored in the camera's metadata under CAMERA_U_SEM; ``CasaSDFModel.get_outputs_for_camera`` moves it
+    onto the camera's ray bundle (as ``u_sem``, like the training rays) before rendering."""
+    camera.metadata = {**(camera.metadata or {}), CAMERA_U_SEM: u_sem}
 
 
 class _WithUncertainty:
@@ -148,6 +159,7 @@ class _WithUncertainty:
         for camera, batch in self.loader:
             if self.datamanager._maps:
                 batch.update(self.datamanager.image_maps(batch["image_idx"], "eval"))
+                attach_camera_u_sem(camera, batch["u_sem"])
             yield camera, batch
 
     def __getattr__(self, name):
