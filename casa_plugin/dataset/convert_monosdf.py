@@ -38,7 +38,7 @@ import numpy as np
 
 from .sdf_layout import (DEFAULT_SCENE_BOX, ConversionError, Log, box_exit_points, check_principal_point,
                          covisibility_pairs, jsonable, place_file, prepare_output, report, write_meta,
-                         write_pairs)
+                         write_pairs, validate_written)
 
 #: MonoSDF's center_crop_type -> (x offset in raw pixels, scale), applied as cx -= offset; K[:2] *= scale
 CENTER_CROP_TYPES: Dict[str, Tuple[float, float]] = {
@@ -264,6 +264,7 @@ def convert_monosdf(scan_dir: Path, output: Path, copy: bool = False, center_cro
         written.append(f"pairs.txt: {np.mean([len(r) for r in rows]):.1f} source views per view on average "
                        "(co-visibility of the scene box)")
     write_meta(out, meta)
+    validate_written(out)
     nxt = []
     if not depths:
         nxt.append(f"casa priors --data {out} --from-dir PRIORS_DIR")

@@ -220,6 +220,18 @@ def write_pairs(folder: Path, pairs: Sequence[Sequence[int]]) -> Path:
     return path
 
 
+def validate_written(folder: Path) -> None:
+    """Read the written dataset back through the project's dataset validator (cameras, image sizes,
+    prior headers, pairs), so a converter never leaves a dataset that training would refuse."""
+    from casa_plugin.dataset.validate import DataFormatError, read_meta, read_pairs
+
+    try:
+        meta = read_meta(folder)
+        read_pairs(folder, meta)
+    except DataFormatError as err:
+        raise ConversionError(f"the converted dataset in {folder} does not validate: {err}") from None
+
+
 def report(log: Log, command: str, output: Path, written: Sequence[str], next_commands: Sequence[str]) -> None:
     """Print what a command wrote and the command(s) to run next."""
     log(f"casa {command}: wrote {output}")
