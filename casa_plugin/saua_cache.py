@@ -282,9 +282,9 @@ def _check_cameras(manifest: Dict, wanted: Sequence[str], entries: Dict[str, Dic
     params = manifest.get("parameters", {})
     recorded_rule = params.get("source_rule")
     k = int(params.get("source_views") or 0)
+    checks = []  # (image, frame index, recorded, now)
     for path in wanted:
-        e = entries[path]
-        rec = e.get("cameras")
+        rec = entries[path].get("cameras")
         if rec is None:
             raise UncertaintyCacheError(f"{folder / MANIFEST_NAME} was written by an older casa precompute that did not "
                                         "record the cameras it used, so it cannot be checked against meta_data.json; "
@@ -305,17 +305,18 @@ def _check_cameras(manifest: Dict, wanted: Sequence[str], entries: Dict[str, Dic
         if any(not 0 <= j < len(meta["frames"]) for j in sources):
             raise UncertaintyCacheError(f"{folder}: the cache is stale: source views {sources} of {path} are not "
                                         f"frames of the dataset now; recompute with: {fix}")
-        now = camera_record(meta, i, sources)
-        what = None
-        if now["camera"] != rec["camera"]:
-            what = f"the camera (camtoworld / intrinsics) or image size of frame {i}"
-        elif now["sources"] != rec["sources"]:
-            what = f"the source views of frame {i} (pairs: {rec['sources']} -> {now['sources']})"
-        elif now["source_cameras"] != rec["source_cameras"]:
-            what = f"the camera of a source view {now['sources']} of frame {i}"
-        if what:
-            raise UncertaintyCacheError(f"{folder}: the cache is stale: {what} ({path}) changed in meta_data.json "
-                                        f"after the cache was computed; recompute with: {fix}")
+        checks.append((path, i, rec, camera_record(meta, i, sources)))
+    # an image's own camera first, then its source views, then their cameras: the message names
+    # the frame whose entry in meta_data.json changed
+    rules = [("camera", "the camera (camtoworld / intrinsics) or image size of frame {i}"),
+             ("sources", "the source views of frame {i} (pairs: {old} -> {new})"),
+             ("source_cameras", "the camera of a source view {new} of frame {i}")]
+    for part, text in rules:
+        for path, i, rec, now in checks:
+            if now[part] != rec[part]:
+                what = text.format(i=i, old=rec["sources"], new=now["sources"])
+                raise UncertaintyCacheError(f"{folder}: the cache is stale: {what} ({path}) changed in "
+                                            f"meta_data.json after the cache was computed; recompute with: {fix}")
 
 
 def precompute_command(data_dir: Path, parameters: Optional[Dict] = None, force: bool = False) -> str:

@@ -105,7 +105,7 @@ def dataset_path(data_dir: Path, value, where: str, allow_external: bool, extern
 
 
 # ---------------------------------------------------------------------------- arrays
-def npy_header(path: Path) -> Tuple[Tuple[int, ...], np.dtype]:
+def npy_header(path: Path, where: str = "") -> Tuple[Tuple[int, ...], np.dtype]:
     """(shape, dtype) of a .npy file from its header; DataFormatError when the header is broken or the
     file is shorter than the header announces (a truncated write)."""
     try:
@@ -117,13 +117,13 @@ def npy_header(path: Path) -> Tuple[Tuple[int, ...], np.dtype]:
                 shape, _, dtype = np.lib.format.read_array_header_2_0(f)
             offset = f.tell()
     except (OSError, ValueError, EOFError) as err:
-        raise DataFormatError(f"{path}: not a readable .npy file ({err}); regenerate it with numpy.save") from None
+        raise DataFormatError(f"{where}{path}: not a readable .npy file ({err}); regenerate it with numpy.save") from None
     if dtype.hasobject:
-        raise DataFormatError(f"{path}: .npy holds Python objects (dtype {dtype}), which are not read (no pickle); "
+        raise DataFormatError(f"{where}{path}: .npy holds Python objects (dtype {dtype}), which are not read (no pickle); "
                               "save a float32 array instead")
     expected = offset + int(np.prod(shape, dtype=np.int64)) * dtype.itemsize
     size = os.path.getsize(path)
-    _require(size >= expected, f"{path}: truncated .npy ({size} bytes, the header announces {expected}); "
+    _require(size >= expected, f"{where}{path}: truncated .npy ({size} bytes, the header announces {expected}); "
              "the file was cut short, regenerate it")
     return tuple(int(v) for v in shape), dtype
 
@@ -143,7 +143,7 @@ def check_prior_header(path: Path, key: str, shape: Tuple[int, ...], where: str)
                     f"{src} {out} SCALE, and point {key} at the .npy")
         raise DataFormatError(f"{where}: {what} file {path} is {suffix or 'without extension'}: unsupported, "
                               f"only .npy is read{hint}")
-    file_shape, dtype = npy_header(path)
+    file_shape, dtype = npy_header(path, f"{where}: ")
     _require(dtype.kind == "f", f"{where}: {what} {path} has dtype {dtype}, expected a float array "
              "(float32); convert it, e.g. array.astype(numpy.float32) in the right units")
     _require(file_shape == tuple(shape), f"{where}: {what} {path} has shape {file_shape}, expected {tuple(shape)} "

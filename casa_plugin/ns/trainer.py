@@ -146,9 +146,14 @@ class CasaTrainer(Trainer):
 
         try:
             super().setup(test_mode=test_mode)
-            self._check_uncertainty_maps()
         except (DataFormatError, UncertaintyCacheError) as err:
             _fail(err, EXIT_BAD_INPUT)
+
+    def setup_optimizers(self):
+        # the host's setup calls this right after building the pipeline, before the checkpoint and the
+        # model's training callbacks: the first point where the datamanager and the model both exist
+        self._check_uncertainty_maps()
+        return super().setup_optimizers()
 
     def _check_uncertainty_maps(self) -> None:
         """A model that reads the SAUA maps fails here when they are not loaded (e.g. the cache's
