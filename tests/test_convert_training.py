@@ -36,7 +36,7 @@ def kappa_dir(src: Path, data: Path, out: Path) -> Path:
 
 
 def train_and_mesh(casa, src: Path, data: Path, tmp_path: Path, capsys) -> dict:
-    """casa precompute, casa train (casa-sdf, 20 steps), casa extract-mesh."""
+    """casa precompute, casa train (casa-sdf, 20 steps), casa extract-mesh --vertex-colors."""
     assert casa(["precompute", "--data", str(data), "--kappa", "dir", "--kappa-dir",
                  str(kappa_dir(src, data, tmp_path / "kappas")), "--threads", "1"]) == 0
     assert casa(["train", "--method", "casa-sdf", "--recipe", "cpu", "--data", str(data), "--output-dir",
@@ -44,9 +44,14 @@ def train_and_mesh(casa, src: Path, data: Path, tmp_path: Path, capsys) -> dict:
     config = next((tmp_path / "outputs").rglob("config.yml"))
     ckpts = sorted(config.parent.glob("nerfstudio_models/step-*.ckpt"))
     assert [c.name for c in ckpts] == ["step-000000019.ckpt"]
-    assert casa(["extract-mesh", "--load-config", str(config), "--resolution", "32",
+    assert casa(["extract-mesh", "--load-config", str(config), "--resolution", "32", "--vertex-colors",
                  "--output", str(tmp_path / "mesh.ply")]) == 0
     assert "metric GT frame" in capsys.readouterr().out
+    import trimesh
+
+    mesh = trimesh.load(tmp_path / "mesh.ply", process=False)
+    colors = np.asarray(mesh.visual.vertex_colors)
+    assert colors.shape == (len(mesh.vertices), 4) and np.ptp(colors[:, :3]) > 0  # coloured, not one flat colour
     return json.loads((data / "meta_data.json").read_text())
 
 

@@ -28,11 +28,13 @@ def add_parser(subparsers) -> None:
     p.add_argument("--device", default=None, help="cpu or cuda (default: cuda when available)")
     p.add_argument("--frame", choices=["gt", "field"], default="gt",
                    help="gt = metric ground-truth frame (default); field = the normalised frame of the SDF")
+    p.add_argument("--vertex-colors", action="store_true",
+                   help="colour each vertex with the colour head, viewed along -normal (casa_plugin.ns.mesh_colors)")
     p.set_defaults(func=run)
 
 
 def extract_run_mesh(run, resolution: int, block: int = 64, frame: str = "gt", verbose: bool = True,
-                     levels: int = 4, stats=None):
+                     levels: int = 4, stats=None, vertex_colors: bool = False):
     """Mesh (trimesh.Trimesh) of a loaded run's SDF over its scene box, in ``frame``."""
     import trimesh
 
@@ -54,9 +56,14 @@ def extract_run_mesh(run, resolution: int, block: int = 64, frame: str = "gt", v
 
     vertices, faces = extract_mesh(sdf_fn, aabb[0], aabb[1], resolution, block=block, device=device,
                                    progress=progress, levels=levels, stats=stats)
+    colors = None
+    if vertex_colors:
+        from casa_plugin.ns.mesh_colors import field_vertex_colors
+
+        colors = field_vertex_colors(model.field, vertices, device=device)  # field-frame vertices
     if frame == "gt":
         vertices = apply_transform(run.field_to_gt, vertices)
-    return trimesh.Trimesh(vertices, faces, process=False)
+    return trimesh.Trimesh(vertices, faces, vertex_colors=colors, process=False)
 
 
 def run(args) -> int:
@@ -75,7 +82,7 @@ def run(args) -> int:
     start = time.time()
     query_stats: dict = {}
     mesh = extract_run_mesh(loaded, args.resolution, block=args.block, frame=args.frame, levels=args.levels,
-                            stats=query_stats)
+                            stats=query_stats, vertex_colors=args.vertex_colors)
     if len(mesh.faces) == 0:
         raise CasaError("the zero level set does not cross the scene box: nothing to write "
                         "(is the run trained? try a later checkpoint)")
@@ -89,7 +96,7 @@ def run(args) -> int:
             "max_num_iterations": loaded.max_num_iterations, "training_finished": loaded.finished,
             "num_vertices": int(len(mesh.vertices)), "num_faces": int(len(mesh.faces)),
             "field_to_gt": loaded.field_to_gt.tolist(), "seconds": round(time.time() - start, 2),
-            "levels": args.levels, "sdf_queries": query_stats}
+            "levels": args.levels, "sdf_queries": query_stats, "vertex_colors": args.vertex_colors}
     args.output.with_suffix(".json").write_text(json.dumps(info, indent=2))
     print(f"casa extract-mesh: wrote {args.output} ({len(mesh.vertices)} vertices, {len(mesh.faces)} faces) "
           f"in the {frame_text}")
