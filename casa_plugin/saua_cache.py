@@ -194,7 +194,7 @@ def _load_array(path: Path, shape: Tuple[int, ...], key: str, where: str = "") -
 
 def load_kappa(path: Path, shape: Tuple[int, int]) -> np.ndarray:
     """(H, W) kappa from a .npy, validated: shape, finite, > 0 (errors name the file and count)."""
-    k = _load_array(path, shape, "kappa_path", "kappa")
+    k = _load_array(path, shape, "kappa_path")
     bad = int(np.count_nonzero(k <= 0))
     if bad:
         raise PrecomputeError(f"{path}: kappa must be > 0, found {bad} values <= 0")

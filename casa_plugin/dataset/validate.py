@@ -128,9 +128,11 @@ def npy_header(path: Path, where: str = "") -> Tuple[Tuple[int, ...], np.dtype]:
     return tuple(int(v) for v in shape), dtype
 
 
-def check_prior_header(path: Path, key: str, shape: Tuple[int, ...], where: str) -> None:
-    """Refuse a prior file that is not a float .npy of ``shape`` (checked from the header only)."""
+def check_prior_header(path: Path, key: str, shape: Tuple[int, ...], where: str = "") -> None:
+    """Refuse a prior file that is not a float .npy of ``shape`` (checked from the header only).
+    Messages read ``WHERE: FILE: what is wrong; how to fix`` (``where`` e.g. ``frames[3].mono_depth_path``)."""
     what = PRIOR_KEYS.get(key, (key, None))[0]
+    at = f"{where}: " if where else ""
     suffix = path.suffix.lower()
     if suffix != ".npy":
         hint = ""
@@ -141,34 +143,36 @@ def check_prior_header(path: Path, key: str, shape: Tuple[int, ...], where: str)
                     f"ScanNet's 16-bit millimetre PNGs: python -c \"import sys, cv2, numpy as np; "
                     f"np.save(sys.argv[2], cv2.imread(sys.argv[1], -1).astype(np.float32) / 1000 * float(sys.argv[3]))\" "
                     f"{src} {out} SCALE, and point {key} at the .npy")
-        raise DataFormatError(f"{where}: {what} file {path} is {suffix or 'without extension'}: unsupported, "
-                              f"only .npy is read{hint}")
-    file_shape, dtype = npy_header(path, f"{where}: ")
-    _require(dtype.kind == "f", f"{where}: {what} {path} has dtype {dtype}, expected a float array "
-             "(float32); convert it, e.g. array.astype(numpy.float32) in the right units")
-    _require(file_shape == tuple(shape), f"{where}: {what} {path} has shape {file_shape}, expected {tuple(shape)} "
+        raise DataFormatError(f"{at}{path}: {what} file is {suffix or 'without extension'}: unsupported, only .npy "
+                              f"is read{hint}")
+    file_shape, dtype = npy_header(path, at)
+    _require(dtype.kind == "f", f"{at}{path}: {what} has dtype {dtype}, expected a float array (float32); convert "
+             "it, e.g. array.astype(numpy.float32) in the right units")
+    _require(file_shape == tuple(shape), f"{at}{path}: {what} has shape {file_shape}, expected {tuple(shape)} "
              f"(from height/width in {META_NAME})")
 
 
 def load_prior(path: Path, key: str, shape: Tuple[int, ...], where: str = "") -> np.ndarray:
     """Load a prior array with every check (header, dtype, shape, finite values, normal range) -> float32.
 
-    ``where`` names the frame (``frames[3].mono_normal_path``) in the messages.
+    ``key`` is its meta_data.json key (``mono_depth_path``, ...); ``where`` names the frame
+    (``frames[3].mono_normal_path``) in the messages.
     """
     path = Path(path)
-    where = where or key
+    what = PRIOR_KEYS.get(key, (key, None))[0]
+    at = f"{where}: " if where else ""
     check_prior_header(path, key, shape, where)
     try:
         array = np.load(path, allow_pickle=False)
     except (OSError, ValueError, EOFError) as err:
-        raise DataFormatError(f"{where}: cannot read {path} ({err}); regenerate it") from None
+        raise DataFormatError(f"{at}{path}: cannot read the {what} ({err}); regenerate it") from None
     bad = int(np.count_nonzero(~np.isfinite(array)))
-    _require(bad == 0, f"{where}: {path} has {bad} NaN/Inf values; fix or regenerate this prior map")
+    _require(bad == 0, f"{at}{path}: {what} has {bad} NaN/Inf values; fix or regenerate this file")
     if key == "mono_normal_path":
         low = float(array.min())
         _require(low >= NORMAL_MIN_STORED,
-                 f"{where}: {path} has values down to {low:.3f}: normals look stored in [-1, 1], but the sdfstudio "
-                 "layout stores (n + 1) / 2 in [0, 1]; convert the file with (array + 1) / 2")
+                 f"{at}{path}: {what} has values down to {low:.3f}: normals look stored in [-1, 1], but the "
+                 "sdfstudio layout stores (n + 1) / 2 in [0, 1]; convert the file with (array + 1) / 2")
     return array.astype(np.float32, copy=False)
 
 
