@@ -97,7 +97,8 @@ def test_same_seed_same_bytes_other_seed_differs(ds, tmp_path):
         assert a[name] == b[name], f"{name} differs between two runs with the same seed"
     # continuous-valued files must change with the seed; integer maps (ids, error masks,
     # pairs) may coincide by chance, e.g. a view that sees only walls
-    varying = [n for n in a if not n.endswith(("_primitive_id.npy", "_prior_error.npy", "pairs.txt"))]
+    varying = [n for n in a if not n.endswith(("_primitive_id.npy", "_prior_error.npy", "pairs.txt",
+                                               "gt_mesh_parts.npz"))]
     assert len(varying) == 2 + 6 * len(json.loads(a["meta_data.json"])["frames"])
     for name in varying:
         assert a[name] != c[name], f"{name} is identical for seeds 0 and 1"
@@ -325,6 +326,46 @@ def test_gt_mesh_metric_and_no_hidden_faces(ds, meta):
         near = ~_strictly_inside(prim, centroids, margin=-2e-4) if prim["type"] == "room" else \
             _strictly_inside(prim, centroids, margin=-2e-4)
         assert np.count_nonzero(near) > 10, prim["name"]
+
+
+def test_gt_mesh_parts_label_every_face_with_its_primitive(ds, meta):
+    mesh = trimesh.load(ds / "gt_mesh.ply", process=False)
+    with np.load(ds / "gt_mesh_parts.npz", allow_pickle=False) as parts:
+        thin, owner = parts["thin"], parts["face_primitive"]
+        names, kinds = list(parts["primitive_names"]), list(parts["primitive_kinds"])
+    prims = meta["casa_synth"]["primitives"]
+    assert thin.shape == owner.shape == (len(mesh.faces),) and thin.dtype == bool
+    assert names == [p["name"] for p in prims] and kinds == [p["kind"] for p in prims]
+    np.testing.assert_array_equal(thin, np.array([p["kind"] == "thin" for p in prims])[owner])
+    assert 0 < thin.mean() < 0.5
+    centroids = mesh.triangles_center
+    for pid, prim in enumerate(prims):
+        if prim["type"] == "room":
+            continue
+        mine = owner == pid
+        assert mine.any(), prim["name"]
+        # a face labelled with a primitive lies on that primitive's boundary (within 2 mm)
+        assert _strictly_inside(prim, centroids[mine], margin=-2e-3).all(), prim["name"]
+
+
+def test_lounge_preset_has_other_thin_parts(tmp_path):
+    root = generate_dataset(tmp_path / "lounge", preset="lounge", seed=0, width=48, height=36, num_views=4,
+                            verbose=False)
+    meta = json.loads((root / "meta_data.json").read_text())
+    prims = {p["name"]: p for p in meta["casa_synth"]["primitives"]}
+    for name in ("coat_stand/pole", "coat_stand/hook_0", "chair_0/slat_0", "window/mullion_v", "curtain/rod",
+                 "pendant/cable"):
+        assert prims[name]["kind"] == "thin", name
+    # rods and cables of 0.5 - 1.5 cm, a 2.4 cm pole
+    assert prims["pendant/cable"]["params"]["radius"] * 2 == pytest.approx(0.006)
+    assert min(prims["curtain/rod"]["params"]["half_size"]) * 2 == pytest.approx(0.012)
+    assert min(prims["chair_0/slat_0"]["params"]["half_size"]) * 2 == pytest.approx(0.008)
+    for prim in prims.values():
+        if prim["kind"] == "thin" and prim["type"] == "box":
+            assert sorted(prim["params"]["half_size"])[1] * 2 <= 0.03, prim["name"]  # thin in two directions
+    # its own layout and its own seed stream: not the room preset's
+    assert meta["casa_synth"]["room"]["max"] == [5.0, 4.0, 2.7]
+    assert (root / "gt_mesh_parts.npz").is_file()
 
 
 # ------------------------------------------------------------------ error model

@@ -22,6 +22,10 @@ presets:
   tiny  3 x 3 x 2.5 m room, one block, one thin pole; default 10 views at 64x48 (seconds)
   room  4.0 x 3.6 x 2.6 m room with table, chairs, lamp, shelf, frame; default 40 views
         at 160x120 (MonoSDF's real data is 384x384: use --width/--height)
+  lounge 5.0 x 4.0 x 2.7 m lounge with sofa, coffee table, coat stand, slatted chairs,
+        window frame, curtain rod, pendant lamp on a 6 mm cable; 40 views at 160x120
+Beside gt_mesh.ply, gt_mesh_parts.npz labels every GT face with its primitive and whether it
+is a thin part (for `casa eval --parts`).
 """
 
 
@@ -34,7 +38,7 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
     )
     p.add_argument("--output", "-o", required=True, type=Path, metavar="DIR",
                    help="dataset folder to create (must be absent or empty unless --force)")
-    p.add_argument("--preset", choices=["tiny", "room"], default="room", help="scene preset (default: room)")
+    p.add_argument("--preset", choices=["tiny", "room", "lounge"], default="room", help="scene preset (default: room)")
     p.add_argument("--seed", type=int, default=0, help="random seed: layout jitter, cameras, priors (default: 0)")
     p.add_argument("--width", type=int, default=None, metavar="W",
                    help="image width in pixels (default: the preset's; alone, keeps the preset's aspect ratio)")

@@ -328,11 +328,17 @@ def cast_rays(prims: Sequence[Primitive], o: np.ndarray, d: np.ndarray) -> Tuple
 
 # --------------------------------------------------------------------------- GT mesh
 def gt_mesh(prims: Sequence[Primitive], max_edge: float = GT_MESH_MAX_EDGE):
-    """Union of the primitives' surfaces (metric GT frame), hidden faces removed.
+    """Union of the primitives' surfaces (metric GT frame), hidden faces removed (see :func:`gt_mesh_with_parts`)."""
+    return gt_mesh_with_parts(prims, max_edge)[0]
+
+
+def gt_mesh_with_parts(prims: Sequence[Primitive], max_edge: float = GT_MESH_MAX_EDGE):
+    """Union of the primitives' surfaces (metric GT frame), hidden faces removed, and each face's primitive.
 
     Each primitive is meshed and subdivided to ``max_edge``; a face is dropped when its
     centroid lies strictly inside another primitive's solid (for the room: strictly
-    outside the room box). Returns a ``trimesh.Trimesh``.
+    outside the room box). Returns ``(trimesh.Trimesh, face_primitive)`` with
+    ``face_primitive`` (F,) int32 = the index in ``prims`` of the primitive each face belongs to.
     """
     import trimesh
 
@@ -349,13 +355,16 @@ def gt_mesh(prims: Sequence[Primitive], max_edge: float = GT_MESH_MAX_EDGE):
         pieces.append(m)
     verts = []
     faces = []
+    owner = []
     offset = 0
-    for m in pieces:
+    for i, m in enumerate(pieces):
         verts.append(np.asarray(m.vertices, dtype=np.float64))
         faces.append(np.asarray(m.faces, dtype=np.int64) + offset)
+        owner.append(np.full(len(m.faces), i, dtype=np.int32))
         offset += len(m.vertices)
     # process=False: keep the vertex order deterministic (no merging/sorting)
-    return trimesh.Trimesh(vertices=np.concatenate(verts), faces=np.concatenate(faces), process=False)
+    mesh = trimesh.Trimesh(vertices=np.concatenate(verts), faces=np.concatenate(faces), process=False)
+    return mesh, np.concatenate(owner)
 
 
 # --------------------------------------------------------------------------- layouts
@@ -513,6 +522,110 @@ def room_layout(rng: np.random.Generator) -> SceneLayout:
     return SceneLayout(primitives=prims, room_min=np.zeros(3), room_max=size)
 
 
+def _slatted_chair(name: str, x: float, y: float, yaw: float, material: Dict, leg_material: Dict) -> List[Primitive]:
+    """Chair with a slatted back, front (+y local) facing ``yaw + pi/2``: seat, 4 legs (1.8 cm), a top rail
+    and four 1.2 cm x 0.8 cm vertical slats between the rear posts."""
+    seat_h, seat_half = 0.46, (0.22, 0.21, 0.015)
+    leg_half, back_top = 0.009, 0.95
+    parts = [_box(f"{name}/seat", "planar", name, (x, y, seat_h), seat_half, yaw, material)]
+    for k, (lx, ly) in enumerate([(-1, -1), (1, -1), (-1, 1), (1, 1)]):
+        ox, oy = _rotz2(yaw, lx * (seat_half[0] - 0.02), ly * (seat_half[1] - 0.02))
+        top = back_top if ly < 0 else seat_h
+        parts.append(_box(f"{name}/leg_{k}", "thin", name, (x + ox, y + oy, 0.5 * (top - SINK)),
+                          (leg_half, leg_half, 0.5 * (top + SINK)), yaw, leg_material))
+    back_y = -(seat_half[1] - 0.02)
+    rx, ry = _rotz2(yaw, 0.0, back_y)
+    rail_z0, rail_z1 = back_top - 0.06, back_top - 0.01
+    parts.append(_box(f"{name}/rail", "planar", name, (x + rx, y + ry, 0.5 * (rail_z0 + rail_z1)),
+                      (seat_half[0] - 0.02, 0.009, 0.5 * (rail_z1 - rail_z0)), yaw, leg_material))
+    for k, sx in enumerate((-0.105, -0.035, 0.035, 0.105)):
+        ox, oy = _rotz2(yaw, sx, back_y)
+        # from inside the seat to inside the rail
+        z0, z1 = seat_h, rail_z0 + 0.01
+        parts.append(_box(f"{name}/slat_{k}", "thin", name, (x + ox, y + oy, 0.5 * (z0 + z1)),
+                          (0.006, 0.004, 0.5 * (z1 - z0)), yaw, leg_material))
+    return parts
+
+
+def lounge_layout(rng: np.random.Generator) -> SceneLayout:
+    """The ``lounge`` preset: 5.0 x 4.0 x 2.7 m room with a sofa, a low coffee table on 1.5 cm legs, a coat
+    stand (2.4 cm pole, 1 cm hooks), two slatted-back chairs, a window frame with mullions, a 1.2 cm curtain
+    rod and a pendant lamp on a 6 mm cable: thin parts of other kinds than ``room``'s."""
+    size = np.array([5.0, 4.0, 2.7])
+    prims: List[Primitive] = [
+        Primitive(name="room", kind="planar", shape="room", centre=size / 2, half=size / 2,
+                  material=_room_material(rng), group="room")
+    ]
+    fabric = {"pattern": "fabric", "colour": _colour(rng, [0.30, 0.42, 0.55]), "amplitude": 0.18, "frequency": 16.0}
+    # --- sofa against the back wall (y = 4.0): base, backrest, two arms
+    sx = 2.2 + _jit(rng, 0.05)
+    prims.append(_box("sofa/base", "planar", "sofa", (sx, 3.55, 0.5 * (0.42 - SINK)), (0.95, 0.40, 0.5 * (0.42 + SINK)),
+                      0.0, fabric))
+    prims.append(_box("sofa/back", "planar", "sofa", (sx, 3.85, 0.5 * (0.85 - SINK)), (0.95, 0.12, 0.5 * (0.85 + SINK)),
+                      0.0, fabric))
+    for k, side in enumerate((-1, 1)):
+        prims.append(_box(f"sofa/arm_{k}", "planar", "sofa", (sx + side * 1.02, 3.55, 0.5 * (0.62 - SINK)),
+                          (0.10, 0.42, 0.5 * (0.62 + SINK)), 0.0, fabric))
+    # --- low coffee table in front of the sofa: 1.0 x 0.55 top at 0.42 m, 1.5 cm square legs
+    cx, cy, cyaw = sx + _jit(rng, 0.05), 2.45 + _jit(rng, 0.04), _jit(rng, 0.06)
+    glass_mat = {"pattern": "checker", "colour": _colour(rng, [0.85, 0.82, 0.75]), "colour2": _colour(rng, [0.25, 0.22, 0.20]),
+                 "cell": 0.08}
+    leg_mat = {"pattern": "bands", "colour": _colour(rng, [0.12, 0.12, 0.13]), "colour2": _colour(rng, [0.80, 0.78, 0.72]),
+               "period": 0.07}
+    prims.append(_box("coffee/top", "planar", "coffee", (cx, cy, 0.41), (0.50, 0.275, 0.012), cyaw, glass_mat))
+    for k, (lx, ly) in enumerate([(-1, -1), (1, -1), (-1, 1), (1, 1)]):
+        ox, oy = _rotz2(cyaw, lx * 0.46, ly * 0.24)
+        prims.append(_box(f"coffee/leg_{k}", "thin", "coffee", (cx + ox, cy + oy, 0.5 * (0.41 - SINK)),
+                          (0.0075, 0.0075, 0.5 * (0.41 + SINK)), cyaw, leg_mat))
+    # --- coat stand near the door corner: base disc, 2.4 cm pole, four 1 cm hooks
+    hx, hy = 0.45 + _jit(rng, 0.03), 0.50 + _jit(rng, 0.03)
+    metal = {"pattern": "bands", "colour": _colour(rng, [0.18, 0.16, 0.15]), "colour2": _colour(rng, [0.72, 0.70, 0.64]),
+             "period": 0.11}
+    prims.append(_cyl("coat_stand/base", "planar", "coat_stand", hx, hy, 0.18, -SINK, 0.02, metal))
+    prims.append(_cyl("coat_stand/pole", "thin", "coat_stand", hx, hy, 0.012, 0.015, 1.78, metal))
+    for k in range(4):
+        yaw = k * math.pi / 2 + 0.4
+        ox, oy = _rotz2(yaw, 0.07, 0.0)
+        # from inside the pole outwards, 12 cm long, 1 cm square
+        prims.append(_box(f"coat_stand/hook_{k}", "thin", "coat_stand", (hx + ox, hy + oy, 1.66), (0.065, 0.005, 0.005),
+                          yaw, metal))
+    # --- two slatted-back chairs at the sides of the coffee table
+    wood = {"pattern": "wood", "colour": _colour(rng, [0.70, 0.52, 0.32]), "colour2": _colour(rng, [0.35, 0.22, 0.10]),
+            "frequency": 10.0}
+    slat_mat = {"pattern": "bands", "colour": _colour(rng, [0.30, 0.18, 0.08]), "colour2": _colour(rng, [0.92, 0.88, 0.78]),
+                "period": 0.06}
+    for name, dx, yaw in (("chair_0", -1.05, -math.pi / 2), ("chair_1", 1.05, math.pi / 2)):
+        prims += _slatted_chair(name, cx + dx + _jit(rng, 0.04), cy + _jit(rng, 0.05), yaw + _jit(rng, 0.1),
+                                wood, slat_mat)
+    # --- window on the right wall (x = 5.0): a view panel inside a 2.4 cm frame with a 1.6 cm cross
+    wy, wz = 2.0 + _jit(rng, 0.05), 1.45 + _jit(rng, 0.03)
+    hw, hh = 0.55, 0.45
+    view_mat = {"pattern": "painting", "colour": _colour(rng, [0.55, 0.75, 0.95]), "colour2": _colour(rng, [0.30, 0.55, 0.25]),
+                "colour3": _colour(rng, [0.95, 0.95, 0.90]), "frequency": 3.0}
+    frame_mat = {"pattern": "solid_noise", "colour": _colour(rng, [0.92, 0.92, 0.90]), "amplitude": 0.1, "frequency": 25.0}
+    wx = 5.0 - 0.005
+    prims.append(_box("window/view", "planar", "window", (wx, wy, wz), (0.005, hw, hh), 0.0, view_mat))
+    for k, side in enumerate((-1, 1)):
+        prims.append(_box(f"window/bar_v{k}", "thin", "window", (wx - 0.02, wy + side * hw, wz), (0.012, 0.012, hh + 0.012),
+                          0.0, frame_mat))
+        prims.append(_box(f"window/bar_h{k}", "thin", "window", (wx - 0.02, wy, wz + side * hh), (0.012, hw + 0.012, 0.012),
+                          0.0, frame_mat))
+    prims.append(_box("window/mullion_v", "thin", "window", (wx - 0.016, wy, wz), (0.008, 0.008, hh), 0.0, frame_mat))
+    prims.append(_box("window/mullion_h", "thin", "window", (wx - 0.016, wy, wz), (0.008, hw, 0.008), 0.0, frame_mat))
+    # --- curtain rod above the window, 1.2 cm square, 8 cm off the wall, on two brackets
+    rod_z = wz + hh + 0.15
+    prims.append(_box("curtain/rod", "thin", "curtain", (5.0 - 0.08, wy, rod_z), (0.006, hw + 0.25, 0.006), 0.0, metal))
+    for k, side in enumerate((-1, 1)):
+        prims.append(_box(f"curtain/bracket_{k}", "thin", "curtain", (5.0 - 0.045, wy + side * (hw + 0.15), rod_z),
+                          (0.045, 0.005, 0.005), 0.0, metal))
+    # --- pendant lamp over the coffee table: 6 mm cable from the ceiling, drum shade
+    shade_mat = {"pattern": "fabric", "colour": _colour(rng, [0.96, 0.90, 0.70]), "amplitude": 0.12, "frequency": 12.0}
+    px, py = cx + _jit(rng, 0.05), cy + _jit(rng, 0.05)
+    prims.append(_cyl("pendant/cable", "thin", "pendant", px, py, 0.003, 1.95, 2.7 + SINK, metal))
+    prims.append(_cyl("pendant/shade", "planar", "pendant", px, py, 0.22, 1.75, 1.97, shade_mat))
+    return SceneLayout(primitives=prims, room_min=np.zeros(3), room_max=size)
+
+
 def tiny_layout(rng: np.random.Generator) -> SceneLayout:
     """The ``tiny`` preset: 3 x 3 x 2.5 m room, one table-like block, one thin pole."""
     size = np.array([3.0, 3.0, 2.5])
@@ -534,4 +647,5 @@ def tiny_layout(rng: np.random.Generator) -> SceneLayout:
 PRESET_LAYOUTS = {
     "tiny": (tiny_layout, 64, 48, 10),
     "room": (room_layout, 160, 120, 40),
+    "lounge": (lounge_layout, 160, 120, 40),
 }

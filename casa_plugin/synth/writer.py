@@ -5,6 +5,7 @@ Output folder (all per-frame files are prefixed with the zero-padded frame index
     meta_data.json              cameras (normalised frame), scene box, casa_synth record
     pairs.txt                   "ref src1 src2 ..." (zero-padded indices), <= 8 sources
     gt_mesh.ply                 GT surface, METRIC GT frame, binary PLY
+    gt_mesh_parts.npz           per-face part labels of gt_mesh.ply (thin: legs, poles, rods, slats, bars < 3 cm)
     000000_rgb.png              (H, W, 3) uint8 RGB (stored as cv2 BGR PNG)
     000000_sensor_depth.npy     (H, W) float32, z-depth in NORMALISED units (metric * s)
     000000_depth.npy            (H, W) float32, simulated monocular depth (affine-invariant)
@@ -40,7 +41,7 @@ import numpy as np
 from . import priors as priors_mod
 from .cameras import HFOV_DEG, Camera, sample_cameras
 from .render import ValueNoise, render_geometry, render_view
-from .scene import PRESET_LAYOUTS, gt_mesh
+from .scene import PRESET_LAYOUTS, gt_mesh_with_parts
 
 GENERATOR_VERSION = "casa-synth 1.0"
 
@@ -58,7 +59,22 @@ PRESETS: Dict[str, Dict] = {
         "height": PRESET_LAYOUTS["room"][2],
         "num_views": PRESET_LAYOUTS["room"][3],
     },
+    "lounge": {
+        "description": "5.0 x 4.0 x 2.7 m lounge: sofa, coffee table, coat stand, slatted chairs, window, curtain rod, "
+                       "pendant lamp on a 6 mm cable",
+        "width": PRESET_LAYOUTS["lounge"][1],
+        "height": PRESET_LAYOUTS["lounge"][2],
+        "num_views": PRESET_LAYOUTS["lounge"][3],
+    },
 }
+
+#: per-preset prefix of every RNG key after the seed: a preset added later gets its own streams
+#: (default_rng([seed, *PRESET_STREAM, STREAM, ...])) while the older presets keep their bytes
+PRESET_STREAM: Dict[str, tuple] = {"tiny": (), "room": (), "lounge": (1,)}
+
+#: the per-face part labels written beside gt_mesh.ply (read by `casa eval --parts`): arrays
+#: thin (F,) bool, face_primitive (F,) int32, primitive_names (P,) str, primitive_kinds (P,) str
+GT_PARTS_FILE = "gt_mesh_parts.npz"
 
 # independent RNG streams: default_rng([seed, STREAM, ...])
 STREAM_LAYOUT, STREAM_TEXTURE, STREAM_CAMERAS, STREAM_PRIOR, STREAM_IMAGE_NOISE = 0, 1, 2, 3, 4
@@ -68,6 +84,19 @@ IMAGE_NOISE_STD = 0.004
 SUPERSAMPLE = 3
 #: pairs.txt: at most this many sources, each with co-visibility >= MIN_COVISIBILITY
 MAX_PAIRS, MIN_COVISIBILITY = 8, 0.05
+
+
+def write_npz(path: Path, **arrays: np.ndarray) -> None:
+    """Like ``np.savez`` (readable with ``np.load(..., allow_pickle=False)``) but byte-deterministic: the zip
+    entries carry a fixed time stamp instead of the time of writing."""
+    import io
+    import zipfile
+
+    with zipfile.ZipFile(path, "w", compression=zipfile.ZIP_STORED) as archive:
+        for name, array in arrays.items():
+            buffer = io.BytesIO()
+            np.lib.format.write_array(buffer, np.asarray(array), allow_pickle=False)
+            archive.writestr(zipfile.ZipInfo(f"{name}.npy", date_time=(1980, 1, 1, 0, 0, 0)), buffer.getvalue())
 
 
 class SynthConfigError(ValueError):
@@ -237,11 +266,12 @@ def _generate_into(folder: Path, preset: str, seed: int, width: int, height: int
     log(f"preset={preset} seed={seed} {width}x{height} views={num_views} -> {folder.name}")
 
     # ---- 1. scene
-    layout = build_layout(np.random.default_rng([seed, STREAM_LAYOUT]))
+    key = [seed, *PRESET_STREAM[preset]]
+    layout = build_layout(np.random.default_rng([*key, STREAM_LAYOUT]))
     prims = layout.primitives
     for pid, prim in enumerate(prims):
         prim.parent = pid
-    noise = ValueNoise(np.random.default_rng([seed, STREAM_TEXTURE]))
+    noise = ValueNoise(np.random.default_rng([*key, STREAM_TEXTURE]))
     thin_ids = np.array([p.kind == "thin" for p in prims])
     centre = np.array([round12(x) for x in layout.room_centre])
     scale = round12(2.0 / (1.1 * float(np.max(layout.room_extent))))
@@ -249,7 +279,7 @@ def _generate_into(folder: Path, preset: str, seed: int, width: int, height: int
         f"room {' x '.join(f'{e:.2f}' for e in layout.room_extent)} m, scale {scale:.6f}")
 
     # ---- 2. cameras: sample in metric, record normalised (rounded), render from the record
-    raw = sample_cameras(layout, num_views, width, height, np.random.default_rng([seed, STREAM_CAMERAS]))
+    raw = sample_cameras(layout, num_views, width, height, np.random.default_rng([*key, STREAM_CAMERAS]))
     fx = round12(raw[0].fx)
     cams: List[Camera] = []
     c2w_norm: List[np.ndarray] = []
@@ -272,13 +302,13 @@ def _generate_into(folder: Path, preset: str, seed: int, width: int, height: int
     for k, cam in enumerate(cams):
         gt = render_view(prims, cam, noise, supersample=SUPERSAMPLE)
         depths.append(gt["depth"])
-        rng_prior = np.random.default_rng([seed, STREAM_PRIOR, k])
+        rng_prior = np.random.default_rng([*key, STREAM_PRIOR, k])
         prior_prims, edits = priors_mod.prior_scene(prims, rng_prior)
         prior = render_geometry(prior_prims, cam)
         parent_ids = np.array([p.parent for p in prior_prims], dtype=np.int64)
         pri = priors_mod.make_priors(gt, prior, parent_ids, thin_ids, cam, scale, rng_prior)
 
-        rng_img = np.random.default_rng([seed, STREAM_IMAGE_NOISE, k])
+        rng_img = np.random.default_rng([*key, STREAM_IMAGE_NOISE, k])
         rgb = np.clip(gt["rgb"] + rng_img.normal(0.0, IMAGE_NOISE_STD, gt["rgb"].shape), 0.0, 1.0)
         rgb8 = np.round(rgb * 255.0).astype(np.uint8)
         stem = f"{k:06d}"
@@ -314,9 +344,12 @@ def _generate_into(folder: Path, preset: str, seed: int, width: int, height: int
     log(f"[4/5] pairs.txt: {np.mean([len(p) for p in pairs]):.1f} sources per view on average")
 
     # ---- 5. GT mesh (metric) and meta data
-    mesh = gt_mesh(prims)
+    mesh, face_primitive = gt_mesh_with_parts(prims)
     (folder / "gt_mesh.ply").write_bytes(mesh.export(file_type="ply", encoding="binary"))
-    log(f"[5/5] gt_mesh.ply: {len(mesh.vertices)} vertices, {len(mesh.faces)} faces (metric)")
+    write_npz(folder / GT_PARTS_FILE, thin=thin_ids[face_primitive], face_primitive=face_primitive,
+              primitive_names=np.array([p.name for p in prims]), primitive_kinds=np.array([p.kind for p in prims]))
+    log(f"[5/5] gt_mesh.ply: {len(mesh.vertices)} vertices, {len(mesh.faces)} faces (metric), "
+        f"{int(thin_ids[face_primitive].sum())} on thin parts ({GT_PARTS_FILE})")
 
     inv_s = round12(1.0 / scale)
     meta = {
@@ -357,6 +390,8 @@ def _generate_into(folder: Path, preset: str, seed: int, width: int, height: int
                 "primitive_id": "(H,W) int16 GT primitive id (index into casa_synth.primitives)",
                 "gt_normal": "(3,H,W) float32 GT unit normal in the world frame, facing the camera",
                 "gt_mesh": "gt_mesh.ply: GT surface in METRIC GT-frame units (apply inverse worldtogt to normalise)",
+                "gt_mesh_parts": f"{GT_PARTS_FILE}: per-face labels of gt_mesh.ply: thin (F,) bool, face_primitive "
+                                 "(F,) int32 index into primitives, primitive_names, primitive_kinds",
                 "pairs": "pairs.txt: 'ref src1 ...' zero-padded frame indices, sources ranked by co-visibility",
             },
         },
