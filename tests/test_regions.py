@@ -137,3 +137,33 @@ def test_regions_fit_and_eval_with_error_map(tiny_dataset, tmp_path):
     assert np.all(colours[on_pole, 0] > colours[on_pole, 2])
     floor = vz[:, 2] < 0.01
     assert np.median(colours[floor, 2]) > np.median(colours[floor, 0])
+
+
+def test_eval_parts_scores_the_thin_parts(tiny_dataset, tmp_path):
+    """A prediction without the thin pole: the thin parts' recall collapses, the rest stays complete."""
+    import json
+
+    import numpy as np
+    import trimesh
+
+    from casa_plugin.cli import main as casa_main
+
+    gt = trimesh.load(tiny_dataset / "gt_mesh.ply", process=False)
+    with np.load(tiny_dataset / "gt_mesh_parts.npz", allow_pickle=False) as parts:
+        thin = parts["thin"]
+    assert thin.any()
+    pred = gt.copy()
+    pred.update_faces(~thin)
+    pred.remove_unreferenced_vertices()
+    pred.export(tmp_path / "pred.ply")
+    out = tmp_path / "metrics.json"
+    assert casa_main(["eval", "--mesh", str(tmp_path / "pred.ply"), "--gt", str(tiny_dataset / "gt_mesh.ply"),
+                      "--parts", str(tiny_dataset / "gt_mesh_parts.npz"), "--protocol", "scannet", "--output", str(out)]) == 0
+    result = json.loads(out.read_text())["parts"]
+    assert result["other"]["recall"] > 0.99 and result["other"]["prec"] > 0.99
+    assert result["thin"]["recall"] < 0.2
+    assert 0 < result["thin"]["area_fraction"] < 0.2
+    # labels of another mesh are refused
+    np.savez(tmp_path / "bad.npz", thin=thin[:-1])
+    assert casa_main(["eval", "--mesh", str(tmp_path / "pred.ply"), "--gt", str(tiny_dataset / "gt_mesh.ply"),
+                      "--parts", str(tmp_path / "bad.npz"), "--protocol", "scannet", "--output", str(out)]) != 0

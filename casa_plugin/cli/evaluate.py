@@ -56,6 +56,9 @@ def add_parser(subparsers) -> None:
     p.add_argument("--num-samples", type=int, default=200_000, help="replica: samples per mesh (default: %(default)s)")
     p.add_argument("--seed", type=int, default=0, help="replica: sampling seed (GT uses seed+1) (default: %(default)s)")
     p.add_argument("--regions", type=Path, default=None, help="thresholds.json from `casa regions fit`")
+    p.add_argument("--parts", type=Path, default=None, metavar="NPZ",
+                   help="per-face part labels of --gt (casa synth's gt_mesh_parts.npz: array 'thin', one bool per GT "
+                        "face): recall / precision / F on the thin parts and on the rest")
     p.add_argument("--error-map", type=Path, default=None, metavar="OUT",
                    help="folder for error_map.ply / error_map.png (and regions.png with --regions)")
     p.add_argument("--mesh-frame", choices=["gt", "normalized"], default="gt",
@@ -129,8 +132,9 @@ def run(args) -> int:
     gt_v, gt_f = _load_mesh(args.gt, "GT")
     if args.protocol == "replica" and (len(pred_f) == 0 or len(gt_f) == 0):
         raise CasaError("the replica protocol samples surfaces: both meshes need faces")
-    if (args.regions or args.error_map) and len(gt_f) == 0:
-        raise CasaError("--regions / --error-map need a GT mesh with faces")
+    if (args.regions or args.error_map or args.parts) and len(gt_f) == 0:
+        raise CasaError("--regions / --error-map / --parts need a GT mesh with faces")
+    gt_face_parts = _load_parts(args.parts, len(gt_f)) if args.parts is not None else None
     timings["load_s"] = round(time.time() - t0, 2)
 
     views, worldtogt = None, None
@@ -201,7 +205,8 @@ def run(args) -> int:
     try:
         metrics, points, regions = evaluate_meshes(pred_v, pred_f, gt_v, gt_f, args.protocol, args.threshold,
                                                    seed=args.seed, num_samples=args.num_samples,
-                                                   downsample=args.downsample, region_thresholds=thresholds)
+                                                   downsample=args.downsample, region_thresholds=thresholds,
+                                                   gt_face_parts=gt_face_parts)
     except ValueError as err:
         raise CasaError(str(err)) from err
     timings["metrics_s"] = round(time.time() - t0, 2)
@@ -227,9 +232,12 @@ def run(args) -> int:
                                f"seed {args.seed} (prediction) and {args.seed + 1} (GT)")
     if gt_cull_stats is not None:
         result["culling_gt"] = gt_cull_stats
-    if regions is not None:
+    if regions is not None and regions["metrics"] is not None:
         result["regions"] = regions["metrics"]
         result["region_thresholds"] = {"file": str(args.regions), **thresholds}
+    if regions is not None and regions["parts"] is not None:
+        result["parts"] = regions["parts"]
+        result["parts_file"] = str(args.parts)
 
     if args.error_map is not None:
         from casa_plugin.core.errormap import write_error_map
@@ -255,14 +263,33 @@ def run(args) -> int:
     m = metrics
     extra = f", Chamfer-L1 {m['chamfer_l1']:.4f}, NC {m['nc']:.4f}" if args.protocol == "replica" else ""
     print(f"casa eval: {args.protocol} protocol, threshold {args.threshold} m{extra}")
-    if regions is not None:
-        for rname, r in regions["metrics"].items():
+    for kind in ("metrics", "parts"):
+        for rname, r in ((regions or {}).get(kind) or {}).items():
             f = "n/a" if r["fscore"] is None else f"{r['fscore']:.3f}"
-            print(f"  {rname:>15}: F {f} ({100 * r['area_fraction']:.1f}% of GT area)")
+            recall = "n/a" if r["recall"] is None else f"{r['recall']:.3f}"
+            print(f"  {rname:>15}: F {f}, recall {recall} ({100 * r['area_fraction']:.1f}% of GT area)")
     print(header)
     print(row)
     print(f"casa eval: wrote {args.output} and {md}")
     return 0
+
+
+def _load_parts(path: Path, num_gt_faces: int):
+    """The (F_gt,) bool thin-part labels of ``--parts``; a wrong file or face count is a clear error."""
+    import numpy as np
+
+    from casa_plugin.cli import CasaError
+
+    try:
+        with np.load(path, allow_pickle=False) as parts:
+            thin = np.asarray(parts["thin"])
+    except (OSError, ValueError, KeyError) as err:
+        raise CasaError(f"--parts {path}: not a part-label file with an array 'thin' ({err}); casa synth writes "
+                        "gt_mesh_parts.npz beside gt_mesh.ply") from err
+    if thin.dtype != bool or thin.shape != (num_gt_faces,):
+        raise CasaError(f"--parts {path}: 'thin' is {thin.dtype} {thin.shape}, expected one bool per GT face "
+                        f"({num_gt_faces}): labels of another GT mesh?")
+    return thin
 
 
 def _json_default(obj):

@@ -266,11 +266,15 @@ def cull_mesh(vertices: np.ndarray, faces: np.ndarray, views, mode: str, depth_t
 def evaluate_meshes(pred_vertices: np.ndarray, pred_faces: np.ndarray, gt_vertices: np.ndarray,
                     gt_faces: np.ndarray, protocol: str, threshold: float = 0.05, seed: int = 0,
                     num_samples: int = 200_000, downsample: float = 0.02,
-                    region_thresholds: Optional[Dict] = None) -> Tuple[Dict, EvalPoints, Optional[Dict]]:
-    """Protocol metrics and, with ``region_thresholds`` ({'planar_max', 'high_frequency_min'}), regional ones.
+                    region_thresholds: Optional[Dict] = None,
+                    gt_face_parts: Optional[np.ndarray] = None) -> Tuple[Dict, EvalPoints, Optional[Dict]]:
+    """Protocol metrics and, with ``region_thresholds`` ({'planar_max', 'high_frequency_min'}), regional ones;
+    with ``gt_face_parts`` ((F_gt,) bool, True on thin parts) the same scores on the thin parts and the rest.
 
-    Meshes must already be in the GT frame and culled. Returns (metrics, points, regions) where
-    ``regions`` = {'metrics': per-region dict, 'face_labels': (F_gt,), 'fractions': ...} or None.
+    Meshes must already be in the GT frame and culled. Returns (metrics, points, regions) where ``regions`` =
+    {'metrics': per-region dict or None, 'face_labels': (F_gt,) or None, 'fractions': ... or None,
+    'parts': {'thin': ..., 'other': ...} or None}, or None when neither was asked for. A point belongs to a
+    region or part through its nearest GT triangle (predicted points) or its own triangle (GT samples).
     """
     from casa_plugin.core import regions as reg
 
@@ -282,16 +286,28 @@ def evaluate_meshes(pred_vertices: np.ndarray, pred_faces: np.ndarray, gt_vertic
     else:
         raise ValueError(f"protocol must be 'scannet' or 'replica', got {protocol!r}")
     metrics["protocol"] = protocol
-    if region_thresholds is None:
+    if region_thresholds is None and gt_face_parts is None:
         return metrics, points, None
-    scores, areas = reg.triangle_scores(gt_vertices, gt_faces)
-    labels = reg.label_triangles(scores, region_thresholds)
-    fractions = reg.area_fractions(labels, areas)
     pred_tri, _ = reg.nearest_triangles(points.pred, gt_vertices, gt_faces)
     if points.gt_faces is not None:
         gt_tri = points.gt_faces
     else:
         gt_tri, _ = reg.nearest_triangles(points.gt, gt_vertices, gt_faces)
-    per_region = reg.region_metrics(points.d_pred, points.d_gt, labels[pred_tri], labels[gt_tri], fractions,
-                                    threshold)
-    return metrics, points, {"metrics": per_region, "face_labels": labels, "fractions": fractions}
+    out: Dict = {"metrics": None, "face_labels": None, "fractions": None, "parts": None}
+    areas = reg.triangle_areas(gt_vertices, gt_faces)
+    if region_thresholds is not None:
+        scores, areas = reg.triangle_scores(gt_vertices, gt_faces)
+        labels = reg.label_triangles(scores, region_thresholds)
+        fractions = reg.area_fractions(labels, areas)
+        out.update(metrics=reg.region_metrics(points.d_pred, points.d_gt, labels[pred_tri], labels[gt_tri], fractions,
+                                              threshold), face_labels=labels, fractions=fractions)
+    if gt_face_parts is not None:
+        thin = np.asarray(gt_face_parts, dtype=bool)
+        if thin.shape != (len(gt_faces),):
+            raise ValueError(f"part labels have shape {thin.shape}, the GT mesh has {len(gt_faces)} faces")
+        part = thin.astype(np.int64)  # 0 = other, 1 = thin
+        total = float(areas.sum()) or 1.0
+        fractions = {"other": float(areas[~thin].sum()) / total, "thin": float(areas[thin].sum()) / total}
+        out["parts"] = reg.region_metrics(points.d_pred, points.d_gt, part[pred_tri], part[gt_tri], fractions,
+                                          threshold, names=("other", "thin"))
+    return metrics, points, out

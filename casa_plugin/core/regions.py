@@ -279,7 +279,8 @@ def _proxy_points(vertices: np.ndarray, faces: np.ndarray, budget: int = 2_000_0
 
 
 def region_metrics(d_pred: np.ndarray, d_gt: np.ndarray, pred_labels: np.ndarray, gt_labels: np.ndarray,
-                   fractions: Dict[str, float], threshold: float = 0.05) -> Dict[str, Dict]:
+                   fractions: Dict[str, float], threshold: float = 0.05,
+                   names: Sequence[str] = REGION_NAMES) -> Dict[str, Dict]:
     """Per-region Acc, Comp, Prec, Recall, F-score (definitions in the module docstring).
 
     Args:
@@ -287,11 +288,13 @@ def region_metrics(d_pred: np.ndarray, d_gt: np.ndarray, pred_labels: np.ndarray
         pred_labels (N,): region of each predicted point's nearest GT triangle.
         gt_labels (M,): region of each GT evaluation point.
         fractions: GT area share per region name.
+        names: the region names, label r = names[r] (default: the curvature regions; ``casa eval --parts``
+            passes ("other", "thin")).
     A region without predicted points has Acc = Prec = None and F = 0; without GT points,
     Comp = Recall = None and F = None.
     """
     out = {}
-    for r, name in enumerate(REGION_NAMES):
+    for r, name in enumerate(names):
         mp, mg = pred_labels == r, gt_labels == r
         acc = float(np.mean(d_pred[mp])) if mp.any() else None
         prec = float(np.mean(d_pred[mp] < threshold)) if mp.any() else None
