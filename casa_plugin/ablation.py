@@ -278,8 +278,10 @@ def write_table(table: Dict, statuses: Dict[str, List[Dict]], out: Path, header:
 
 
 def run_tables(names: Sequence[str], data: Path, out: Path, recipe: str, iterations: Optional[int],
-               seeds: Sequence[int], resolution: int, extra: Sequence[str] = ()) -> List[Path]:
-    """Every row x seed of the named tables (``extra``: ns-train flags appended to every row)."""
+               seeds: Sequence[int], resolution: int, extra: Sequence[str] = (),
+               rows: Optional[Sequence[str]] = None) -> List[Path]:
+    """Every row x seed of the named tables (``extra``: ns-train flags appended to every row; ``rows``: only
+    these rows, in this order; the tables still list the other rows' earlier results)."""
     out.mkdir(parents=True, exist_ok=True)
     log = out / "setup_log.txt"
     ensure_uncertainty(data, log)
@@ -295,9 +297,8 @@ def run_tables(names: Sequence[str], data: Path, out: Path, recipe: str, iterati
     written = []
     for name in names:
         table = load_table(name)
-        statuses = {}
-        for row in table["rows"]:
-            statuses[row["name"]] = []
+        statuses = {row["name"]: [] for row in table["rows"]}
+        for row in _selected_rows(table, rows):
             for seed in seeds:
                 print(f"casa ablate: {name} / {row['name']} / seed {seed} ...", flush=True)
                 status = run_row(name, row, seed, data, out, recipe, iterations, resolution, thresholds, extra)
@@ -306,5 +307,21 @@ def run_tables(names: Sequence[str], data: Path, out: Path, recipe: str, iterati
                          f" at {status.get('failed_stage')} ({status.get('error') or 'log: ' + str(status.get('log'))})"),
                       flush=True)
                 statuses[row["name"]].append(status)
+        for row in table["rows"]:  # rows not run now: their earlier results, where there are any
+            if not statuses[row["name"]]:
+                statuses[row["name"]] = [s for s in (_read_json(_row_dir(out, name, row["name"], seed) / "status.json")
+                                                     for seed in seeds) if s is not None]
         written.append(write_table(table, statuses, out, header))
     return written
+
+
+def _selected_rows(table: Dict, rows: Optional[Sequence[str]]) -> List[Dict]:
+    """The table's rows to run, in the order ``rows`` names them (all, in table order, when None)."""
+    if not rows:
+        return list(table["rows"])
+    by_name = {row["name"]: row for row in table["rows"]}
+    unknown = [r for r in rows if r not in by_name]
+    if unknown:
+        raise KeyError(f"table '{table['table']}' has no row {', '.join(repr(r) for r in unknown)}; rows: "
+                       + ", ".join(repr(r) for r in by_name))
+    return [by_name[r] for r in rows]

@@ -51,6 +51,16 @@ def test_signal_table_runs_without_saua():
     assert flags("signal", "AngMF uncertainty")["pipeline.model.saua.schedule"] == "static-threshold"
 
 
+def test_row_selection_keeps_the_given_order():
+    from casa_plugin.ablation import _selected_rows
+
+    table = load_table("components")
+    assert [r["name"] for r in _selected_rows(table, ["+CALADT", "Baseline"])] == ["+CALADT", "Baseline"]
+    assert len(_selected_rows(table, None)) == len(table["rows"])
+    with pytest.raises(KeyError, match="no row 'Nope'"):
+        _selected_rows(table, ["Nope"])
+
+
 def test_set_flags_and_list(capsys):
     from casa_plugin.ablation import parse_set_flags
     from casa_plugin.cli import main as casa_main

@@ -34,6 +34,9 @@ def add_parser(subparsers) -> None:
     p.add_argument("--output", type=Path, default=Path("ablation"), help="output folder (default: %(default)s)")
     p.add_argument("--set", dest="set_flags", action="append", default=[], metavar="KEY=VALUE",
                    help="an ns-train flag for every row, e.g. pipeline.model.saua.lambda-base=1.0 (repeatable)")
+    p.add_argument("--row", dest="rows", action="append", default=None, metavar="NAME",
+                   help="run only this row (repeatable; run in the order given; the table keeps the other rows' "
+                        "earlier results)")
     p.add_argument("ns_train_args", nargs=argparse.REMAINDER, help="after '--': ns-train flags for every row")
     p.set_defaults(func=run)
 
@@ -53,6 +56,8 @@ def run(args) -> int:
     for name in names:
         if name not in TABLES:
             raise CasaError(f"unknown table '{name}'; available: {', '.join(TABLES)} or all")
+    if args.rows and len(names) != 1:
+        raise CasaError("--row selects rows of ONE table: add --table NAME")
     if args.list:
         for name in names:
             table = load_table(name)
@@ -70,9 +75,9 @@ def run(args) -> int:
         raise CasaError(f"--seeds must be comma-separated integers, got '{args.seeds}'") from err
     try:
         written = run_tables(names, args.data, args.output, args.recipe, args.max_num_iterations, seeds,
-                             args.resolution, extra)
-    except RuntimeError as err:
-        raise CasaError(str(err)) from err
+                             args.resolution, extra, rows=args.rows)
+    except (RuntimeError, KeyError) as err:
+        raise CasaError(str(err).strip("'\"")) from err
     for path in written:
         print(f"casa ablate: wrote {path} and {path.with_suffix('.csv')}")
     return 0
