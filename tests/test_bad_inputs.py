@@ -232,6 +232,22 @@ def test_bad_dataset_is_refused_with_one_line(case: Case, reader: str, scene, tm
         assert "max_num_iterations" not in out and not (tmp_path / "out").exists()
 
 
+@pytest.mark.slow
+def test_ns_train_refuses_a_bad_dataset_with_one_line(scene, tmp_path, capsys):
+    """ns-train itself (no casa train pre-check): the trainer's setup prints the dataparser's error."""
+    from nerfstudio.scripts.train import main as ns_train_main
+
+    from casa_plugin.cli.train import build_config, trainer_argv
+
+    _set_c2w(3, _nan_entry)(scene)
+    config = build_config("casa-monosdf", trainer_argv("casa-monosdf", "cpu", scene, tmp_path / "out", None, "run",
+                                                       FAST_TRAIN + ["--max-num-iterations", "1"]))
+    capsys.readouterr()
+    with pytest.raises(SystemExit) as exit_:
+        ns_train_main(config)
+    assert_one_clear_line(exit_.value.code, capsys.readouterr().err, 2, ["frames[3].camtoworld", "NaN"])
+
+
 def test_bad_prior_through_the_dataparser_names_the_frame(scene):
     """The dataset class (ns-train's path) uses the same checks when it loads an array."""
     from casa_plugin.dataset.validate import DataFormatError

@@ -6,6 +6,10 @@ is exactly ``ns-train casa-monosdf <recipe flags> --data DIR --output-dir OUT ..
 in-process (same config parsing, same trainer), with ``--vis tensorboard`` unless given.
 The config written by nerfstudio (``OUT/<experiment>/<method>/<timestamp>/config.yml``) is
 printed at the end; ``casa extract-mesh --load-config`` takes it.
+
+The dataset is validated first (cameras, images, priors, pairs, paths): a bad one is refused with
+one line and exit status 2 before nerfstudio prints its config. A non-finite loss or gradient
+stops training with exit status 3 (``casa_plugin.ns.trainer``).
 """
 
 from __future__ import annotations
