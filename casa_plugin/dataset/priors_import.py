@@ -244,11 +244,40 @@ def _corr(a: np.ndarray, b: np.ndarray) -> float:
 
 
 # ----------------------------------------------------------------------------- main
+def write_priors(data_dir: Path, meta: Dict, depths: Sequence[Optional[np.ndarray]],
+                 normals: Sequence[Optional[np.ndarray]], record: Dict) -> Tuple[int, int]:
+    """Write canonical priors and then ``meta_data.json`` (atomically, the rest of it kept).
+
+    ``depths[i]``: (H, W) depth or None (keep frame i's); ``normals[i]``: (3, H, W) stored normal
+    in [0, 1] or None. Files: ``DATA/mono_priors/<stem>_{depth,normal}.npy`` (float32, each written
+    to a temporary name and renamed). ``record`` goes to ``meta['casa_priors']``.
+    Returns (depth maps written, normal maps written).
+    """
+    from casa_plugin.saua_cache import atomic_save_npy
+
+    (Path(data_dir) / OUTPUT_DIRNAME).mkdir(exist_ok=True)
+    n_depth = n_normal = 0
+    for i, f in enumerate(meta["frames"]):
+        stem, _ = _stem(f["rgb_path"])
+        if depths[i] is not None:
+            name = f"{OUTPUT_DIRNAME}/{stem}_depth.npy"
+            atomic_save_npy(Path(data_dir) / name, np.asarray(depths[i], dtype=np.float32))
+            f["mono_depth_path"] = name
+            n_depth += 1
+        if normals[i] is not None:
+            name = f"{OUTPUT_DIRNAME}/{stem}_normal.npy"
+            atomic_save_npy(Path(data_dir) / name, np.asarray(normals[i], dtype=np.float32))
+            f["mono_normal_path"] = name
+            n_normal += 1
+    meta["has_mono_prior"] = all("mono_depth_path" in f and "mono_normal_path" in f for f in meta["frames"])
+    meta["casa_priors"] = record
+    write_meta(data_dir, meta)
+    return n_depth, n_normal
+
+
 def import_priors(data_dir: Path, from_dir: Path, options: Optional[ImportOptions] = None,
                   log: Optional[Log] = print) -> Dict:
     """Import the priors in ``from_dir`` into the dataset ``data_dir``; returns the detection record."""
-    from casa_plugin.saua_cache import atomic_save_npy
-
     opts = options or ImportOptions()
     log = log or (lambda msg: None)
     data_dir = Path(data_dir).expanduser().absolute()
@@ -288,8 +317,6 @@ def import_priors(data_dir: Path, from_dir: Path, options: Optional[ImportOption
                               "{name} = RGB stem)")
 
     Ks = [np.asarray(f["intrinsics"], dtype=np.float64)[:3, :3] for f in frames]
-    out_dir = data_dir / OUTPUT_DIRNAME
-    out_dir.mkdir(exist_ok=True)
 
     # ---- depth
     depths: List[Optional[np.ndarray]] = [None] * len(frames)
@@ -396,25 +423,9 @@ def import_priors(data_dir: Path, from_dir: Path, options: Optional[ImportOption
         for i, n in enumerate(decoded):
             normals[i] = n * AXES[axes]
 
-    # ---- write the maps, then meta_data.json atomically
-    written_depth = written_normal = 0
-    for i, f in enumerate(frames):
-        stem, _ = _stem(f["rgb_path"])
-        if depths[i] is not None:
-            name = f"{OUTPUT_DIRNAME}/{stem}_depth.npy"
-            atomic_save_npy(data_dir / name, depths[i].astype(np.float32))
-            f["mono_depth_path"] = name
-            written_depth += 1
-        if normals[i] is not None:
-            name = f"{OUTPUT_DIRNAME}/{stem}_normal.npy"
-            stored = np.clip((np.transpose(normals[i], (2, 0, 1)) + 1.0) * 0.5, 0.0, 1.0).astype(np.float32)
-            atomic_save_npy(data_dir / name, stored)
-            f["mono_normal_path"] = name
-            written_normal += 1
-    meta["has_mono_prior"] = all("mono_depth_path" in f and "mono_normal_path" in f for f in frames)
-    meta["casa_priors"] = {"source": "dir", **det}
-    write_meta(data_dir, meta)
-
+    stored = [None if n is None else np.clip((np.transpose(n, (2, 0, 1)) + 1.0) * 0.5, 0.0, 1.0) for n in normals]
+    counts = write_priors(data_dir, meta, depths, stored, {"source": "dir", **det})
+    written_depth, written_normal = counts
     lines = []
     if "depth" in det:
         d = det["depth"]

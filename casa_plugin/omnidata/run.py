@@ -1,0 +1,96 @@
+"""``casa priors --depth-normal omnidata``: Omnidata depth and normal priors for a dataset.
+
+Preprocessing as sdfstudio's ``extract_monocular_cues.py``: the network sees a 384 x 384 RGB
+image (depth model: normalised with mean 0.5, std 0.5; normal model: [0, 1]) and its outputs
+are clamped to [0, 1]. sdfstudio resizes the short side to 384 and centre-crops; here the
+dataset's images must already be square (``casa convert nerfstudio`` crops them, 384 x 384 by
+default), so the prior covers exactly the image, and maps are resized back bilinearly when the
+image is not 384 x 384. Non-square images are refused (tiling is not implemented).
+
+The results are written through :func:`casa_plugin.dataset.priors_import.write_priors`
+(``DATA/mono_priors/``, ``meta_data.json`` rewritten atomically).
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Dict, List, Optional
+
+import numpy as np
+
+from .model import INPUT_SIZE, OmnidataCheckpointError
+
+OmnidataError = OmnidataCheckpointError
+
+
+def _device(device: Optional[str]) -> str:
+    import torch
+
+    if device in (None, "auto"):
+        return "cuda" if torch.cuda.is_available() else "cpu"
+    if str(device).startswith("cuda") and not torch.cuda.is_available():
+        raise OmnidataError(f"--device {device}: CUDA is not available here; use --device cpu")
+    return str(device)
+
+
+def write_omnidata_priors(data_dir: Path, depth_checkpoint: Optional[Path] = None,
+                          normal_checkpoint: Optional[Path] = None, device: Optional[str] = None,
+                          input_size: int = INPUT_SIZE, models: Optional[Dict] = None, log=print) -> Dict:
+    """Run the Omnidata models on every image of ``data_dir`` and write the canonical priors.
+
+    ``models`` ({"depth": DPTHybrid, "normal": DPTHybrid}) replaces loading from checkpoints
+    (tests). ``input_size`` is the network input side (384: the official one). Returns the
+    ``casa_priors`` record.
+    """
+    import cv2
+    import torch
+
+    from casa_plugin.dataset.priors_import import write_priors
+    from casa_plugin.dataset.sdf_layout import ConversionError, read_meta_json, report
+
+    from .model import load_omnidata, predict
+
+    log = log or (lambda msg: None)
+    data_dir = Path(data_dir).expanduser().absolute()
+    meta = read_meta_json(data_dir)
+    h, w = int(meta["height"]), int(meta["width"])
+    if h != w:
+        raise ConversionError(f"{data_dir}: images are {w}x{h}; Omnidata runs on square {input_size}x{input_size} "
+                              "crops: convert with `casa convert nerfstudio ... --size 384` (centre crop), or compute "
+                              "the priors elsewhere and import them with --from-dir")
+    if input_size % 32:
+        raise OmnidataError(f"input size {input_size} must be a multiple of 32")
+    dev = _device(device)
+    nets = dict(models or {})
+    for task, ckpt in (("depth", depth_checkpoint), ("normal", normal_checkpoint)):
+        if task not in nets and ckpt is not None:
+            log(f"casa priors: loading the Omnidata {task} model from {ckpt}")
+            nets[task] = load_omnidata(ckpt, task=task, device=dev)
+    if not nets:
+        raise OmnidataError("no Omnidata model given: pass --depth-checkpoint and/or --normal-checkpoint")
+    n = len(meta["frames"])
+    depths: List[Optional[np.ndarray]] = [None] * n
+    normals: List[Optional[np.ndarray]] = [None] * n
+    every = max(1, n // 10)
+    for i, f in enumerate(meta["frames"]):
+        img = cv2.imread(str(data_dir / f["rgb_path"]), cv2.IMREAD_COLOR)
+        if img is None:
+            raise ConversionError(f"{data_dir / f['rgb_path']}: cannot read the image")
+        rgb = torch.from_numpy(cv2.cvtColor(img, cv2.COLOR_BGR2RGB))
+        if "depth" in nets:
+            depths[i] = predict(nets["depth"], rgb, input_size).cpu().numpy()
+        if "normal" in nets:
+            normals[i] = predict(nets["normal"], rgb, input_size).cpu().numpy()
+        if (i + 1) % every == 0 or i + 1 == n:
+            log(f"casa priors: omnidata {i + 1}/{n} images")
+    record = {"source": "omnidata", "model": "DPT-Hybrid (vitb_rn50_384)", "input_size": input_size,
+              "depth_checkpoint": str(depth_checkpoint) if depth_checkpoint else None,
+              "normal_checkpoint": str(normal_checkpoint) if normal_checkpoint else None,
+              "storage": "depth (H,W) clamped network output; normal (3,H,W) clamped output = (n+1)/2, OpenCV camera frame"}
+    n_depth, n_normal = write_priors(data_dir, meta, depths, normals, record)
+    lines = [f"Omnidata ({', '.join(sorted(nets))}) at {input_size}x{input_size}: {n_depth} depth and {n_normal} "
+             "normal maps -> mono_priors/", f"meta_data.json: has_mono_prior = {meta['has_mono_prior']}"]
+    nxt = [f"casa precompute --data {data_dir} --kappa angmf --angmf-checkpoint scannet.pt",
+           f"ns-train casa-sdf --data {data_dir} --vis tensorboard"]
+    report(log, "priors", data_dir / "meta_data.json", lines, nxt)
+    return record
