@@ -53,6 +53,10 @@ class CasaMonoSDFModelConfig(NeuSModelConfig):
     """Depth prior loss per ray: 'median-l1' = |s_i D_hat - D| with per-image median scaling (paper);
     'scale-shift' = 0.5 (s_i D + t_i - (50 D_hat + 0.5))^2 with per-image least squares (MonoSDF).
     Both align per image, so rays of a batch should come from one image (the default sampler does this)."""
+    sensor_depth_loss_mult: float = 0.0
+    """Weight of an L1 loss between the rendered z-depth and the dataset's sensor depth, holes (0) masked
+    (sdfstudio's sensor-depth L1; casa_plugin.core.sensor_depth). 0 = off (the paper's recipe); needs
+    sensor_depth_path in every frame."""
     cos_anneal_end: int = 50000
     """Steps over which NeuS's cos-anneal ratio grows from 0 to 1 (hard-coded 50000 in the host)."""
     num_samples: int = 64
@@ -190,6 +194,14 @@ class CasaMonoSDFModel(NeuSModel):
         for name, loss in per_ray.items():
             weighted = loss if weights is None else weights * loss
             loss_dict[name] = weighted.mean() * mults[name]
+        if self.config.sensor_depth_loss_mult > 0.0:
+            from casa_plugin.core.sensor_depth import sensor_depth_l1
+
+            if "sensor_depth" not in batch:
+                raise ValueError("--pipeline.model.sensor-depth-loss-mult > 0 but the batch has no sensor depth: the "
+                                 "dataset needs sensor_depth_path in every frame (and include-sensor-depth True)")
+            loss_dict["sensor_depth_loss"] = self.config.sensor_depth_loss_mult * sensor_depth_l1(
+                outputs["depth"], batch["sensor_depth"].to(self.device))
         return loss_dict
 
     # ------------------------------------------------------------------ metrics
