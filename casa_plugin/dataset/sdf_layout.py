@@ -27,6 +27,8 @@ PAIRS_NAME = "pairs.txt"
 #: pairs: at most this many source views per reference view, each seeing at least this
 #: fraction of the reference view's sample points
 MAX_PAIRS, MIN_COVISIBILITY = 8, 0.05
+#: a point is hidden from a view when its z-depth exceeds (1 + this) x the view's depth at its pixel
+OCCLUSION_TOLERANCE = 0.05
 #: protocols §1: the scene box of MonoSDF-normalised indoor scenes
 DEFAULT_SCENE_BOX = {"aabb": [[-1.0, -1.0, -1.0], [1.0, 1.0, 1.0]], "near": 0.05, "far": 2.5, "radius": 1.0,
                      "collider_type": "box"}
@@ -162,7 +164,7 @@ def box_exit_points(K: np.ndarray, c2w: np.ndarray, width: int, height: int, aab
 
 
 def visible_fraction(points: np.ndarray, K: np.ndarray, c2w: np.ndarray, width: int, height: int,
-                     depth: Optional[np.ndarray] = None, rel_tol: float = 0.05) -> float:
+                     depth: Optional[np.ndarray] = None, rel_tol: Optional[float] = None) -> float:
     """Fraction of world points (N, 3) that project in front of and inside a view.
 
     With the view's own z-depth map ``depth`` (H, W) a point also has to pass
@@ -170,6 +172,7 @@ def visible_fraction(points: np.ndarray, K: np.ndarray, c2w: np.ndarray, width: 
     """
     if len(points) == 0:
         return 0.0
+    rel_tol = OCCLUSION_TOLERANCE if rel_tol is None else rel_tol
     w2c = np.linalg.inv(np.asarray(c2w, dtype=np.float64))
     cam = points @ w2c[:3, :3].T + w2c[:3, 3]
     z = cam[:, 2]
@@ -187,26 +190,43 @@ def visible_fraction(points: np.ndarray, K: np.ndarray, c2w: np.ndarray, width: 
 
 def covisibility_pairs(Ks: Sequence[np.ndarray], c2ws: Sequence[np.ndarray], width: int, height: int,
                        points: Sequence[np.ndarray], depths: Optional[Sequence[np.ndarray]] = None,
-                       max_pairs: int = MAX_PAIRS, min_covisibility: float = MIN_COVISIBILITY) -> List[List[int]]:
+                       max_pairs: int = MAX_PAIRS, min_covisibility: float = MIN_COVISIBILITY,
+                       max_points: int = 1024) -> List[List[int]]:
     """Source views per reference view, ranked by co-visibility.
 
-    ``points[i]`` are world points (N_i, 3) on what view i sees; view j's score for reference
-    i is the fraction of them that j sees (:func:`visible_fraction`, with j's depth map when
-    ``depths`` is given). Views scoring below ``min_covisibility`` are left out; ties are
-    broken by index. Returns ``pairs[i] = [j, ...]`` (at most ``max_pairs``).
+    ``points[i]`` are world points (N_i, 3) on what view i sees (at most ``max_points`` of them,
+    evenly subsampled, are used); view j's score for reference i is the fraction of them that j
+    sees (:func:`visible_fraction`'s rule, with j's depth map when ``depths`` is given). Views
+    scoring below ``min_covisibility`` are left out; ties are broken by index. Returns
+    ``pairs[i] = [j, ...]`` (at most ``max_pairs``). All views j are scored at once per i.
     """
     n = len(c2ws)
+    w2c = np.linalg.inv(np.stack([np.asarray(c, dtype=np.float64) for c in c2ws]))  # (n, 4, 4)
+    K = np.stack([np.asarray(k, dtype=np.float64)[:3, :3] for k in Ks])  # (n, 3, 3)
     pairs: List[List[int]] = []
     for i in range(n):
-        scores = []
-        for j in range(n):
-            if j == i:
-                continue
-            c = visible_fraction(points[i], Ks[j], c2ws[j], width, height,
-                                 None if depths is None else depths[j])
-            if c >= min_covisibility:
-                scores.append((-round(c, 9), j))
-        pairs.append([j for _, j in sorted(scores)[:max_pairs]])
+        pts = np.asarray(points[i], dtype=np.float64).reshape(-1, 3)
+        if len(pts) > max_points:
+            pts = pts[np.linspace(0, len(pts) - 1, max_points).astype(np.int64)]
+        if len(pts) == 0:
+            pairs.append([])
+            continue
+        cam = np.einsum("vab,nb->vna", w2c[:, :3, :3], pts) + w2c[:, None, :3, 3]  # (n, N, 3)
+        z = cam[..., 2]
+        uvw = np.einsum("vab,vnb->vna", K, cam)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            u, v = uvw[..., 0] / uvw[..., 2], uvw[..., 1] / uvw[..., 2]
+        seen = (z > 1e-6) & (u >= 0) & (u < width) & (v >= 0) & (v < height)
+        if depths is not None:
+            for j in range(n):
+                ok = seen[j]
+                if np.any(ok):
+                    d = depths[j][np.floor(v[j, ok]).astype(int), np.floor(u[j, ok]).astype(int)]
+                    hidden = (d > 0) & (z[j, ok] > (1.0 + OCCLUSION_TOLERANCE) * d)
+                    seen[j, np.flatnonzero(ok)[hidden]] = False
+        score = seen.mean(axis=1)
+        order = [j for j in np.lexsort((np.arange(n), -np.round(score, 9))) if j != i and score[j] >= min_covisibility]
+        pairs.append([int(j) for j in order[:max_pairs]])
     return pairs
 
 
