@@ -184,3 +184,13 @@ def test_distorted_images_are_undistorted_with_the_same_pinhole_k(tiny_dataset, 
     err_back = np.mean(np.abs(back[inner] - pinhole[inner]))
     err_distorted = np.mean(np.abs(distorted[inner] - pinhole[inner]))
     assert err_back < 0.2 * err_distorted, (err_back, err_distorted)
+
+
+def test_frames_are_sorted_by_file_name(tiny_dataset, tmp_path):
+    tf = write_capture(tiny_dataset, tmp_path / "cap", points=False, depth=False)
+    first = convert_nerfstudio(tmp_path / "cap", tmp_path / "a", size=None, pairs=False, log=None)
+    tf["frames"] = tf["frames"][::-1]  # COLMAP's image-id order is arbitrary
+    (tmp_path / "cap" / "transforms.json").write_text(json.dumps(tf))
+    second = convert_nerfstudio(tmp_path / "cap", tmp_path / "b", size=None, pairs=False, log=None)
+    assert second["casa_convert"]["source_images"][0] == "images/frame_00001.png"
+    assert [f["camtoworld"] for f in first["frames"]] == [f["camtoworld"] for f in second["frames"]]

@@ -22,6 +22,7 @@ What is written (``OUT/``):
 * ``worldtogt`` = normalised -> metric: ``x_gt = m (x_n / s + c)`` with ``m`` metres per
   capture unit (``metric_scale``; 1 for Polycam / Record3D, whose poses are metric; unknown
   for COLMAP, then the GT frame is the capture's own frame, ``m = 1``, and said so);
+* frames sorted by ``file_path`` (``casa_convert.source_images[i]`` is output frame i's image);
 * ``pairs.txt`` by co-visibility of what each view sees (its sensor depth, else the sparse
   points in its frustum, else where its rays leave the scene box);
 * ``NNNNNN_sensor_depth.npy`` (normalised z-depth) when the frames have ``depth_file_path`` and
@@ -202,6 +203,9 @@ def convert_nerfstudio(data_dir: Path, output: Path, size: Optional[Tuple[int, i
     frames_in = meta_in.get("frames") or []
     if not frames_in:
         raise ConversionError(f"{tf_path}: no frames")
+    # ns-process-data lists COLMAP frames in image-id order: sort by file name so that output
+    # index i follows the capture (video frames stay consecutive)
+    frames_in = sorted(frames_in, key=lambda f: str(f.get("file_path", "")))
     source = detect_source(meta_in)
     metric_note = "given by --scale"
     if metric_scale is None and source == "polycam":
@@ -336,6 +340,7 @@ def convert_nerfstudio(data_dir: Path, output: Path, size: Optional[Tuple[int, i
                          else "the capture frame in its own (unknown) units"),
             "applied_transform": meta_in.get("applied_transform"),
             "crop": {"x0": x0, "y0": y0, "width": cw, "height": ch, "input_width": w_in, "input_height": h_in},
+            "source_images": [str(f["file_path"]) for f in frames_in],
         },
     }
     written = [f"{len(frames)} views {w_out}x{h_out} (from {w_in}x{h_in}: crop {cw}x{ch} at ({x0}, {y0})"
