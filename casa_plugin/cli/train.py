@@ -1,11 +1,17 @@
 """``casa train``: run ``ns-train`` for a casa method with a named recipe from ``configs/``.
 
     casa train --recipe cpu --data DIR --output-dir OUT [-- any other ns-train flags]
+    casa train --resume OUT/<experiment>/<method>/<timestamp>
 
 is exactly ``ns-train casa-monosdf <recipe flags> --data DIR --output-dir OUT ...`` run
 in-process (same config parsing, same trainer), with ``--vis tensorboard`` unless given.
 The config written by nerfstudio (``OUT/<experiment>/<method>/<timestamp>/config.yml``) is
 printed at the end; ``casa extract-mesh --load-config`` takes it.
+
+``--resume RUN_DIR`` continues an interrupted run to its ORIGINAL last step from its newest
+readable checkpoint: tau and the learning rate follow the original schedule
+(``casa_plugin.ns.resume``). Plain ``ns-train ... --load-dir`` instead starts a new run that trains
+max-num-iterations MORE steps (tau clips at 1, the LR schedule runs past its end).
 
 The dataset is validated first (cameras, images, priors, pairs, paths): a bad one is refused with
 one line and exit status 2 before nerfstudio prints its config. A non-finite loss or gradient
@@ -27,6 +33,8 @@ def add_parser(subparsers) -> None:
     p.add_argument("--method", default="casa-monosdf", choices=METHODS, help="registered method (default: %(default)s)")
     p.add_argument("--recipe", default="paper", help="recipe name in configs/ (default: %(default)s); see --list-recipes")
     p.add_argument("--list-recipes", action="store_true", help="print the recipes and their flags, then exit")
+    p.add_argument("--resume", type=Path, default=None, metavar="RUN_DIR",
+                   help="continue the run in RUN_DIR (its config.yml) to its original end; other options are ignored")
     p.add_argument("--data", type=Path, help="dataset root (sdfstudio layout, meta_data.json)")
     p.add_argument("--output-dir", type=Path, default=Path("outputs"), help="nerfstudio output dir (default: %(default)s)")
     p.add_argument("--experiment-name", default=None, help="experiment name (default: the data folder name)")
@@ -89,6 +97,16 @@ def run(args) -> int:
         for name in available_recipes():
             print(f"{name}: {load_recipe(name).get('description', '')}")
             print("    " + " ".join(recipe_flags(name)))
+        return 0
+    if args.resume is not None:
+        from casa_plugin.ns.resume import ResumeError, load_run_config, resume_run
+
+        try:
+            validate_training_data(load_run_config(args.resume))
+            resume_run(args.resume)
+        except ResumeError as err:
+            raise CasaError(str(err)) from None
+        print(f"casa train: config written to {args.resume / 'config.yml'}", flush=True)
         return 0
     if args.recipe not in available_recipes():
         raise CasaError(f"unknown recipe '{args.recipe}'; available: {', '.join(available_recipes())}")

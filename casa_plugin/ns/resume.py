@@ -1,0 +1,92 @@
+"""Resume a run to its ORIGINAL end (``casa train --resume RUN_DIR``).
+
+nerfstudio's ``--load-dir`` starts a new run from a checkpoint: it trains ``max-num-iterations``
+MORE steps after the loaded one, so a run of T steps interrupted at step k and resumed with the
+same flags ends at k + T. For casa-sdf that is wrong twice: tau = step / T passes 1 (CALADT's gate
+and SAUA's annealing clip there), and the cosine learning-rate schedule, whose state is restored
+with the checkpoint, runs past its end.
+
+``resume_run`` continues the same run instead: it reads the run's own ``config.yml`` (T, the
+data, every flag), loads the newest readable checkpoint k of its ``nerfstudio_models/`` (the
+trainer's rule, ``casa_plugin.ns.trainer``), and trains steps k + 1 ... T - 1 in the same folder.
+tau is measured against T (the model takes T from the config at setup) and the learning rate
+continues the restored schedule (its max steps are T's), so both equal those of an
+uninterrupted run at every step. The random streams are seeded anew (from the config's seed), so
+batches after k differ from the uninterrupted run's. Single process only.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+
+class ResumeError(RuntimeError):
+    """The run folder cannot be resumed; the message says why and what to do."""
+
+
+def load_run_config(run_dir: Path):
+    """The TrainerConfig of a run folder, pointed at that folder (wherever the run was started from)."""
+    import yaml
+
+    from nerfstudio.engine.trainer import TrainerConfig
+
+    run_dir = Path(run_dir)
+    config_path = run_dir / "config.yml"
+    if not config_path.is_file():
+        raise ResumeError(f"{config_path} not found: pass the run folder that holds config.yml and nerfstudio_models/")
+    # nerfstudio's own format: YAML with python-object tags (only load configs you wrote)
+    config = yaml.load(config_path.read_text(), Loader=yaml.Loader)
+    if not isinstance(config, TrainerConfig):
+        raise ResumeError(f"{config_path} is not a nerfstudio TrainerConfig")
+    # base_dir = output_dir / experiment_name / method_name / timestamp: re-anchor it on run_dir
+    config.output_dir = run_dir.parent.parent.parent
+    config.experiment_name, config.method_name, config.timestamp = run_dir.parent.parent.name, run_dir.parent.name, \
+        run_dir.name
+    if config.get_base_dir().resolve() != run_dir.resolve():
+        raise ResumeError(f"{run_dir}: the folder is not laid out as OUTPUT/EXPERIMENT/METHOD/TIMESTAMP")
+    return config
+
+
+def resume_run(run_dir: Path) -> int:
+    """Train ``run_dir``'s run from its newest readable checkpoint to its original last step.
+
+    Returns the number of steps trained (0 when the run had already finished)."""
+    from nerfstudio.scripts.train import _set_random_seed
+
+    from casa_plugin.ns.trainer import checkpoint_files, newest_readable_checkpoint
+
+    run_dir = Path(run_dir)
+    config = load_run_config(run_dir)
+    total = int(config.max_num_iterations)
+    ckpt_dir = run_dir / config.relative_model_dir
+    if not checkpoint_files(ckpt_dir):
+        raise ResumeError(f"no checkpoint (step-*.ckpt) in {ckpt_dir}: nothing to resume from; start the run again")
+    try:
+        _, state = newest_readable_checkpoint(ckpt_dir)
+    except ValueError as err:
+        raise ResumeError(str(err)) from None
+    step = int(state["step"])
+    del state
+    if step >= total - 1:
+        print(f"casa train: {run_dir} already finished (checkpoint step {step} of {total}): nothing to resume")
+        return 0
+    data = Path(config.pipeline.datamanager.data or config.pipeline.datamanager.dataparser.data)
+    if not (data / "meta_data.json").is_file():
+        raise ResumeError(f"the run's dataset {data} is not there (relative paths are read from the current folder): "
+                          "run --resume from the folder the run was started in")
+    config.load_dir = ckpt_dir
+    config.load_step = None  # the trainer takes the newest readable checkpoint
+    print(f"casa train: resuming {run_dir} from step {step} to its end (step {total - 1}); tau and the learning "
+          f"rate continue the schedule of {total} steps", flush=True)
+    _set_random_seed(config.machine.seed)
+    trainer = config.setup(local_rank=0, world_size=1)
+    trainer.setup()  # builds the model (tau against T), loads the checkpoint (optimisers, LR schedulers)
+    remaining = total - trainer._start_step
+    # the host's loop runs config.max_num_iterations steps from the loaded one: only the steps left.
+    # Everything that measures progress (tau, the LR schedule) was set up with T above.
+    config.max_num_iterations = remaining
+    try:
+        trainer.train()
+    finally:
+        config.max_num_iterations = total
+    return remaining
