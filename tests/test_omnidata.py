@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 import torch
 
-from casa_plugin.omnidata.model import DPTHybrid, OmnidataCheckpointError, load_omnidata, predict
+from casa_plugin.omnidata.model import DPTHybrid, OmnidataCheckpointError, load_omnidata, predict, tile_offsets
 
 #: (key, shape) facts of the official layout (after Lightning's "model." prefix)
 LAYOUT = {
@@ -113,7 +113,44 @@ def test_shapes_and_output_range(depth_model, normal_model):
     assert float(n.min()) >= 0 and float(n.max()) <= 1
 
 
-def test_casa_priors_omnidata_writes_the_canonical_priors(depth_model, normal_model, tmp_path, tiny_dataset, capsys):
+class AffineTiles(torch.nn.Module):
+    """A stand-in network whose depth output is a different positive affine map of the input's red
+    channel on every call (the affine ambiguity of a monocular depth network), and whose 'normal'
+    output is its input."""
+
+    def __init__(self, task: str):
+        super().__init__()
+        self.task = task
+        self.p = torch.nn.Parameter(torch.zeros(1))
+        self.gen = torch.Generator().manual_seed(0)
+        self.calls = 0
+
+    def forward(self, x):
+        self.calls += 1
+        if self.task == "normal":
+            return x
+        a, b = 0.2 + torch.rand(2, generator=self.gen)
+        return a * (x[:, :1] * 0.5 + 0.5) * 0.5 + b * 0.1  # input normalised with mean/std 0.5
+
+
+def test_tiles_cover_non_square_images_and_align_depth():
+    assert tile_offsets(53, 32, 16) == [0, 10, 21] and tile_offsets(32, 32, 16) == [0]
+    h, w = 48, 80
+    u, v = np.meshgrid(np.linspace(0, 1, w), np.linspace(0, 1, h))
+    red = 0.2 + 0.6 * (0.5 + 0.5 * np.sin(3 * u) * np.cos(2 * v))
+    rgb = torch.from_numpy(np.stack([red, 1 - red, 0.5 * np.ones_like(red)], -1)).float()
+    depth_net, normal_net = AffineTiles("depth"), AffineTiles("normal")
+    d = predict(depth_net, rgb, size=32, min_overlap=16).numpy().astype(np.float64)
+    n = predict(normal_net, rgb, size=32, min_overlap=16).numpy()
+    assert depth_net.calls == 3 and d.shape == (h, w) and n.shape == (3, h, w)
+    # the stitched depth is ONE affine map of the true signal although each tile had its own
+    a = np.stack([red.ravel(), np.ones(red.size)], 1)
+    fit = np.linalg.lstsq(a, d.ravel(), rcond=None)[0]
+    assert fit[0] > 0 and np.max(np.abs(a @ fit - d.ravel())) < 0.02 * np.ptp(d)
+    assert np.max(np.abs(n[0] - red)) < 0.03  # blended tiles reproduce the (resized) input
+
+
+def test_casa_priors_omnidata_writes_the_canonical_priors(depth_model, normal_model, tmp_path, capsys):
     from casa_plugin.cli import main
     from casa_plugin.dataset.validate import validate_dataset
     from casa_plugin.omnidata.run import write_omnidata_priors
@@ -130,7 +167,13 @@ def test_casa_priors_omnidata_writes_the_canonical_priors(depth_model, normal_mo
         assert n.shape == (3, 48, 48) and n.dtype == np.float32 and 0 <= n.min() and n.max() <= 1
     validate_dataset(data)
     assert "next:" in capsys.readouterr().out
-    # non-square images are refused before any checkpoint is read
-    assert main(["priors", "--data", str(tiny_dataset), "--depth-normal", "omnidata",
+    # non-square images (64x48): tiles
+    wide = generate_dataset(tmp_path / "wide", preset="tiny", seed=1, width=64, height=48, num_views=2, verbose=False)
+    record = write_omnidata_priors(wide, models={"normal": normal_model}, input_size=32)
+    assert "tiles" in record["tiles"]
+    meta = json.loads((tmp_path / "wide" / "meta_data.json").read_text())
+    assert np.load(tmp_path / "wide" / meta["frames"][0]["mono_normal_path"]).shape == (3, 48, 64)
+    # the CLI names a missing checkpoint
+    assert main(["priors", "--data", str(data), "--depth-normal", "omnidata",
                  "--depth-checkpoint", str(tmp_path / "missing.ckpt")]) == 2
-    assert "square" in capsys.readouterr().err
+    assert "does not exist" in capsys.readouterr().err

@@ -286,23 +286,96 @@ def load_omnidata(checkpoint: Union[str, Path, Mapping], task: str = "auto",
 
 
 # ------------------------------------------------------------------------ inference
-def preprocess(rgb: Tensor, task: str, size: int = INPUT_SIZE) -> Tensor:
-    """(H, W, 3) square RGB (uint8 or float [0, 1]) -> (1, 3, size, size) network input:
-    bilinear resize (antialiased when shrinking); depth: (x - 0.5) / 0.5; normal: x."""
-    x = rgb.float() / 255.0 if rgb.dtype == torch.uint8 else rgb.float()
-    x = x[..., :3].permute(2, 0, 1)[None]
-    if tuple(x.shape[-2:]) != (size, size):
-        x = F.interpolate(x, size=(size, size), mode="bilinear", align_corners=False, antialias=x.shape[-1] > size)
+def network_input(x: Tensor, task: str) -> Tensor:
+    """RGB (B, 3, H, W) in [0, 1] -> the network's input: depth (x - 0.5) / 0.5, normal x (sdfstudio's
+    ``extract_monocular_cues.py``)."""
     return (x - 0.5) / 0.5 if task == "depth" else x
 
 
+def tile_offsets(length: int, size: int, min_overlap: int) -> List[int]:
+    """Start offsets of ``size``-long tiles covering ``[0, length)`` with overlaps >= ``min_overlap``,
+    evenly spread, first at 0 and last at ``length - size``. Example: (53, 32, 16) -> [0, 10, 21]."""
+    if length <= size:
+        return [0]
+    n = int(math.ceil((length - size) / float(size - min_overlap))) + 1
+    return [int(round(v)) for v in torch.linspace(0, length - size, n).tolist()]
+
+
+def _tile_weights(offsets: List[int], k: int, size: int) -> Tensor:
+    """(size,) blending weights of tile k: linear ramps over its overlaps with the neighbours, 1 elsewhere."""
+    w = torch.ones(size, dtype=torch.float64)
+    pos = torch.arange(size, dtype=torch.float64) + 0.5
+    if k > 0:
+        ov = offsets[k - 1] + size - offsets[k]
+        w = torch.minimum(w, pos / ov)
+    if k + 1 < len(offsets):
+        ov = offsets[k] + size - offsets[k + 1]
+        w = torch.minimum(w, (size - pos) / ov)
+    return w.clamp_min(1e-3)
+
+
+def stitch_tiles(run, x: Tensor, size: int, min_overlap: int, align_affine: bool) -> Tensor:
+    """Run ``run`` ((1, 3, size, size) -> (1, C, size, size)) on overlapping square tiles along the
+    long side of ``x`` (1, 3, H, W) (short side = ``size``) and blend them into (1, C, H, W).
+
+    Tiles are blended with linear ramps over their overlaps. With ``align_affine`` (affine-invariant
+    depth), each tile is first mapped by the least-squares (s, t) that fits ``s d + t`` to the
+    mosaic of the previous tiles on their overlap (falling back to the median ratio when s <= 0).
+    """
+    h, w = x.shape[-2:]
+    along_w = w >= h
+    length = w if along_w else h
+    offsets = tile_offsets(length, size, min_overlap)
+    acc = wsum = None
+    for k, o in enumerate(offsets):
+        tile = x[..., :, o:o + size] if along_w else x[..., o:o + size, :]
+        out = run(tile).double()
+        if acc is None:
+            acc = torch.zeros(*out.shape[:2], h, w, dtype=torch.float64, device=out.device)
+            wsum = torch.zeros(h, w, dtype=torch.float64, device=out.device)
+        sl = (slice(None), slice(o, o + size)) if along_w else (slice(o, o + size), slice(None))
+        if align_affine and k > 0:
+            seen = wsum[sl] > 0
+            ref = (acc[0, 0][sl] / wsum[sl].clamp_min(1e-12))[seen]
+            d = out[0, 0][seen]
+            a = torch.stack([d, torch.ones_like(d)], dim=1)
+            s_t = torch.linalg.lstsq(a, ref[:, None]).solution[:, 0]
+            if not float(s_t[0]) > 0:
+                s_t = torch.stack([ref.median() / d.median().clamp_min(1e-12), torch.zeros((), dtype=d.dtype)])
+            out = out * s_t[0] + s_t[1]
+        wt = _tile_weights(offsets, k, size).to(out.device)
+        wt2 = wt[None, :].expand(h, size) if along_w else wt[:, None].expand(size, w)
+        acc[(slice(None), slice(None)) + sl] += out * wt2
+        wsum[sl] += wt2
+    return (acc / wsum.clamp_min(1e-12)).float()
+
+
 @torch.no_grad()
-def predict(model: DPTHybrid, rgb: Tensor, size: int = INPUT_SIZE) -> Tensor:
-    """Omnidata prior of one square image at its own resolution: depth (H, W) or stored normal
-    (3, H, W), clamped to [0, 1] (bilinear resizing back; normals stay in Omnidata's storage)."""
+def predict(model: DPTHybrid, rgb: Tensor, size: int = INPUT_SIZE, min_overlap: int = 128) -> Tensor:
+    """Omnidata prior of one image at its own resolution: depth (H, W) or stored normal (3, H, W).
+
+    The image is resized so that its short side is ``size`` (sdfstudio's preprocessing); a square
+    image is one network pass, a non-square one is covered by overlapping ``size`` x ``size`` tiles
+    along its long side (:func:`stitch_tiles`: depth tiles aligned by scale and shift, normals
+    blended). Network outputs are clamped to [0, 1] (normals stay in Omnidata's (n + 1) / 2
+    storage); the result is resized back bilinearly. Stitched depth is affine-aligned relative
+    depth (>= 0, possibly above 1).
+    """
     device = next(model.parameters()).device
     h, w = rgb.shape[:2]
-    out = model(preprocess(rgb.to(device), model.task, size)).clamp(0.0, 1.0)
+    x = rgb.to(device)
+    x = (x.float() / 255.0 if x.dtype == torch.uint8 else x.float())[..., :3].permute(2, 0, 1)[None]
+    short = min(h, w)
+    sh, sw = max(size, int(round(h * size / short))), max(size, int(round(w * size / short)))
+    if (sh, sw) != (h, w):
+        x = F.interpolate(x, size=(sh, sw), mode="bilinear", align_corners=False, antialias=short > size)
+
+    def run(t: Tensor) -> Tensor:
+        return model(network_input(t, model.task)).clamp(0.0, 1.0)
+
+    out = run(x) if sh == sw else stitch_tiles(run, x, size, min(min_overlap, size // 2), model.task == "depth")
     if tuple(out.shape[-2:]) != (h, w):
-        out = F.interpolate(out, size=(h, w), mode="bilinear", align_corners=False).clamp(0.0, 1.0)
-    return out[0, 0].float() if model.task == "depth" else out[0].float()
+        out = F.interpolate(out, size=(h, w), mode="bilinear", align_corners=False)
+    if model.task == "depth":
+        return out[0, 0].float().clamp_min(0.0)
+    return out[0].float().clamp(0.0, 1.0)

@@ -2,10 +2,13 @@
 
 Preprocessing as sdfstudio's ``extract_monocular_cues.py``: the network sees a 384 x 384 RGB
 image (depth model: normalised with mean 0.5, std 0.5; normal model: [0, 1]) and its outputs
-are clamped to [0, 1]. sdfstudio resizes the short side to 384 and centre-crops; here the
-dataset's images must already be square (``casa convert nerfstudio`` crops them, 384 x 384 by
-default), so the prior covers exactly the image, and maps are resized back bilinearly when the
-image is not 384 x 384. Non-square images are refused (tiling is not implemented).
+are clamped to [0, 1]. sdfstudio resizes the short side to 384 and centre-crops, so its priors
+cover the crop only (its converters crop the images to match). Here the prior always covers the
+whole image, so the dataset's cameras stay as they are: a square image (``casa convert
+nerfstudio`` makes 384 x 384 by default) is one pass; a non-square one is covered by overlapping
+384 x 384 tiles along its long side (depth tiles aligned by least-squares scale and shift on the
+overlaps, normals blended; :func:`casa_plugin.omnidata.model.stitch_tiles`). Maps are resized
+back to the image bilinearly.
 
 The results are written through :func:`casa_plugin.dataset.priors_import.write_priors`
 (``DATA/mono_priors/``, ``meta_data.json`` rewritten atomically).
@@ -54,10 +57,6 @@ def write_omnidata_priors(data_dir: Path, depth_checkpoint: Optional[Path] = Non
     data_dir = Path(data_dir).expanduser().absolute()
     meta = read_meta_json(data_dir)
     h, w = int(meta["height"]), int(meta["width"])
-    if h != w:
-        raise ConversionError(f"{data_dir}: images are {w}x{h}; Omnidata runs on square {input_size}x{input_size} "
-                              "crops: convert with `casa convert nerfstudio ... --size 384` (centre crop), or compute "
-                              "the priors elsewhere and import them with --from-dir")
     if input_size % 32:
         raise OmnidataError(f"input size {input_size} must be a multiple of 32")
     dev = _device(device)
@@ -84,12 +83,15 @@ def write_omnidata_priors(data_dir: Path, depth_checkpoint: Optional[Path] = Non
         if (i + 1) % every == 0 or i + 1 == n:
             log(f"casa priors: omnidata {i + 1}/{n} images")
     record = {"source": "omnidata", "model": "DPT-Hybrid (vitb_rn50_384)", "input_size": input_size,
+              "tiles": "one pass" if h == w else f"overlapping {input_size}x{input_size} tiles along the long side",
               "depth_checkpoint": str(depth_checkpoint) if depth_checkpoint else None,
               "normal_checkpoint": str(normal_checkpoint) if normal_checkpoint else None,
-              "storage": "depth (H,W) clamped network output; normal (3,H,W) clamped output = (n+1)/2, OpenCV camera frame"}
+              "storage": ("depth (H,W): clamped network output (tiles: scale/shift-aligned); normal (3,H,W): clamped "
+                          "output = (n+1)/2, OpenCV camera frame")}
     n_depth, n_normal = write_priors(data_dir, meta, depths, normals, record)
-    lines = [f"Omnidata ({', '.join(sorted(nets))}) at {input_size}x{input_size}: {n_depth} depth and {n_normal} "
-             "normal maps -> mono_priors/", f"meta_data.json: has_mono_prior = {meta['has_mono_prior']}"]
+    lines = [f"Omnidata ({', '.join(sorted(nets))}) at {input_size}x{input_size} ({record['tiles']}): {n_depth} depth "
+             f"and {n_normal} normal maps -> mono_priors/",
+             f"meta_data.json: has_mono_prior = {meta['has_mono_prior']}"]
     nxt = [f"casa precompute --data {data_dir} --kappa angmf --angmf-checkpoint scannet.pt",
            f"ns-train casa-sdf --data {data_dir} --vis tensorboard"]
     report(log, "priors", data_dir / "meta_data.json", lines, nxt)
