@@ -22,7 +22,7 @@ def machine() -> str:
         pass
     gpu = torch.cuda.get_device_name(0) if torch.cuda.is_available() else "no GPU"
     load = os.getloadavg()[0] if hasattr(os, "getloadavg") else float("nan")
-    return (f"{platform.node()}: {cpu}, {os.cpu_count()} cores, {gpu}, torch {torch.__version__} "
+    return (f"{cpu}, {os.cpu_count()} cores, {gpu}, torch {torch.__version__} "
             f"({torch.get_num_threads()} threads), {platform.platform()}, load average {load:.2f}")
 
 

@@ -5,6 +5,7 @@
 Configurations (each in its own subprocess, so peak memory is its own):
   cpu            the `cpu` recipe (configs/cpu.toml) as is
   paper-128rays  the paper architecture (8x256 MLP, 4x256 colour MLP, 64+64 samples) with 128 rays
+  paper          the paper recipe as is (1024 rays: the GPU check; not in the default set)
 Per configuration: median (and IQR) of >= 10 iterations after warm-up, measured with the
 same step as nerfstudio's trainer (casa_plugin.ns.harness), and peak memory: CUDA
 max_memory_allocated on a GPU; on CPU the growth of the process's peak RSS over its RSS
@@ -31,6 +32,7 @@ from benchutil import machine, room_data, rss_mb, timed_step  # noqa: E402
 
 CONFIGS = {
     "cpu": ("cpu", []),
+    "paper": ("paper", []),
     "paper-128rays": ("paper", ["--pipeline.datamanager.train-num-rays-per-batch", "128"]),
 }
 
@@ -75,7 +77,7 @@ def main() -> int:
     parser.add_argument("--iters", type=int, default=10)
     parser.add_argument("--warmup", type=int, default=3)
     parser.add_argument("--device", default=None)
-    parser.add_argument("--configs", default=",".join(CONFIGS))
+    parser.add_argument("--configs", default="cpu,paper-128rays", help=f"comma-separated, of {', '.join(CONFIGS)}")
     parser.add_argument("--json", type=Path, help="also write the results here")
     parser.add_argument("--_one", help=argparse.SUPPRESS)
     args = parser.parse_args()

@@ -3,6 +3,8 @@ strict checkpoint loading both ways, tau/gate plumbing, and that CALADT really c
 
 from __future__ import annotations
 
+import os
+
 import pytest
 import torch
 
@@ -14,13 +16,16 @@ FLAGS = ["--pipeline.datamanager.train-num-rays-per-batch", "64", "--pipeline.mo
 
 
 NO_SAUA = ["--pipeline.model.saua.schedule", "uniform"]  # static w = 1: needs no uncertainty caches
+#: CASA_TEST_DEVICE=cuda runs these tests on a GPU (bench/gpu_check.py)
+DEVICE = os.environ.get("CASA_TEST_DEVICE", "cpu")
 
 
 def harness(method, data, tmp_path, extra=()):
     if method == "casa-sdf" and "--pipeline.model.saua.schedule" not in extra:
         extra = NO_SAUA + list(extra)
-    argv = trainer_argv(method, "cpu", data, tmp_path, "x", method, FLAGS + list(extra))
-    return Harness(build_config(method, argv), seed=0)
+    argv = trainer_argv(method, "cpu", data, tmp_path, "x", method,
+                        FLAGS + ["--machine.device-type", DEVICE.split(":")[0]] + list(extra))
+    return Harness(build_config(method, argv), device=DEVICE, seed=0)
 
 
 def one_step(h, step, seed):
@@ -173,7 +178,7 @@ def test_lambda_base_matched_equates_the_baselines_prior_mass(tiny_with_caches, 
     seed_everything(3)
     _, batch = full.pipeline.datamanager.next_train(50)
     model.field.set_progress(0.0)
-    assert torch.allclose(model.prior_weights({}, batch), torch.full((64,), model.lambda_base))
+    assert torch.allclose(model.prior_weights({}, batch).cpu(), torch.full((64,), model.lambda_base))
     # written beside the run's config when there is a run folder
     model.run_dir = tmp_path / "run"
     model.setup_prior_mass(full.pipeline.datamanager)
