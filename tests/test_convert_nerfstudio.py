@@ -194,3 +194,16 @@ def test_frames_are_sorted_by_file_name(tiny_dataset, tmp_path):
     second = convert_nerfstudio(tmp_path / "cap", tmp_path / "b", size=None, pairs=False, log=None)
     assert second["casa_convert"]["source_images"][0] == "images/frame_00001.png"
     assert [f["camtoworld"] for f in first["frames"]] == [f["camtoworld"] for f in second["frames"]]
+
+
+def test_a_failed_conversion_leaves_the_previous_dataset(tiny_dataset, tmp_path):
+    tf = write_capture(tiny_dataset, tmp_path / "cap", points=False, depth=False)
+    tf["frames"][0]["transform_matrix"][0][1] += 2e-4  # round-off of an exported pose: accepted, re-orthonormalised
+    (tmp_path / "cap" / "transforms.json").write_text(json.dumps(tf))
+    convert_nerfstudio(tmp_path / "cap", tmp_path / "out", size=None, pairs=False, log=None)
+    before = (tmp_path / "out" / "meta_data.json").read_bytes()
+    (tmp_path / "cap" / "images" / "frame_00005.png").write_bytes(b"not a png")
+    with pytest.raises(ConversionError, match="frame_00005.png: cannot read"):
+        convert_nerfstudio(tmp_path / "cap", tmp_path / "out", size=None, force=True, log=None)
+    assert (tmp_path / "out" / "meta_data.json").read_bytes() == before
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["cap", "out"]  # no staging folder left

@@ -36,9 +36,9 @@ from typing import Dict, List, Optional, Tuple
 
 import numpy as np
 
-from .sdf_layout import (DEFAULT_SCENE_BOX, ConversionError, Log, box_exit_points, check_principal_point,
-                         covisibility_pairs, jsonable, place_file, prepare_output, report, write_meta,
-                         write_pairs, validate_written)
+from .sdf_layout import (DEFAULT_SCENE_BOX, ConversionError, Log, abort_output, begin_output, box_exit_points,
+                         check_principal_point, commit_output, covisibility_pairs, jsonable, place_file, report,
+                         validate_written, write_meta, write_pairs)
 
 #: MonoSDF's center_crop_type -> (x offset in raw pixels, scale), applied as cx -= offset; K[:2] *= scale
 CENTER_CROP_TYPES: Dict[str, Tuple[float, float]] = {
@@ -215,56 +215,63 @@ def convert_monosdf(scan_dir: Path, output: Path, copy: bool = False, center_cro
                     f"{width}x{height}); convert without this prior kind removed, or re-import the priors with "
                     f"`casa priors --data OUT --from-dir DIR`, which converts shapes")
 
-    out = prepare_output(output, force)
-    frames = []
-    for i in range(n):
-        frame = {"rgb_path": images[i].name, "camtoworld": c2ws[i], "intrinsics": Ks[i]}
-        place_file(images[i], out / images[i].name, copy)
-        if depths:
-            place_file(depths[i], out / depths[i].name, copy)
-            place_file(normals[i], out / normals[i].name, copy)
-            frame["mono_depth_path"] = depths[i].name
-            frame["mono_normal_path"] = normals[i].name
-        if masks:
-            place_file(masks[i], out / masks[i].name, copy)
-            frame["foreground_mask"] = masks[i].name
-        frames.append(frame)
+    final, out = begin_output(output, force)
+    try:
+        frames = []
+        for i in range(n):
+            frame = {"rgb_path": images[i].name, "camtoworld": c2ws[i], "intrinsics": Ks[i]}
+            place_file(images[i], out / images[i].name, copy)
+            if depths:
+                place_file(depths[i], out / depths[i].name, copy)
+                place_file(normals[i], out / normals[i].name, copy)
+                frame["mono_depth_path"] = depths[i].name
+                frame["mono_normal_path"] = normals[i].name
+            if masks:
+                place_file(masks[i], out / masks[i].name, copy)
+                frame["foreground_mask"] = masks[i].name
+            frames.append(frame)
 
-    scene_box = dict(DEFAULT_SCENE_BOX)
-    meta = {
-        "camera_model": "OPENCV",
-        "height": height,
-        "width": width,
-        "has_mono_prior": bool(depths),
-        "has_sensor_depth": False,
-        "worldtogt": scale_mats[0],
-        "scene_box": scene_box,
-        "frames": frames,
-        "casa_convert": {
-            "source": "monosdf",
-            "scan": str(scan),
-            "center_crop_type": center_crop_type,
-            "pixel_centers": pixel_centers,
-            "files": "copied" if copy else "symbolic links to the scan's files",
-            "foreground_mask": "MonoSDF's *_mask.npy: no depth/normal prior loss where mask <= 0.5" if masks else None,
-        },
-    }
-    written = [f"{n} views {width}x{height}, intrinsics and poses from cameras.npz (OpenCV axes, normalised frame), "
-               "worldtogt = scale_mat_0",
-               f"priors: {'linked' if not copy else 'copied'} as-is" if depths else
-               "priors: none in the scan (run `casa priors` below)"]
-    if masks:
-        written.append(f"masks: {len(masks)} *_mask.npy kept as frames[].foreground_mask")
-    if pairs:
-        aabb = np.asarray(scene_box["aabb"], dtype=np.float64)
-        pts = [box_exit_points(Ks[i], c2ws[i], width, height, aabb) for i in range(n)]
-        rows = covisibility_pairs(Ks, c2ws, width, height, pts)
-        write_pairs(out, rows)
-        meta["pairs"] = "pairs.txt"
-        written.append(f"pairs.txt: {np.mean([len(r) for r in rows]):.1f} source views per view on average "
-                       "(co-visibility of the scene box)")
-    write_meta(out, meta)
-    validate_written(out)
+        scene_box = dict(DEFAULT_SCENE_BOX)
+        meta = {
+            "camera_model": "OPENCV",
+            "height": height,
+            "width": width,
+            "has_mono_prior": bool(depths),
+            "has_sensor_depth": False,
+            "worldtogt": scale_mats[0],
+            "scene_box": scene_box,
+            "frames": frames,
+            "casa_convert": {
+                "source": "monosdf",
+                "scan": str(scan),
+                "center_crop_type": center_crop_type,
+                "pixel_centers": pixel_centers,
+                "files": "copied" if copy else "symbolic links to the scan's files",
+                "foreground_mask": ("MonoSDF's *_mask.npy: no depth/normal prior loss where mask <= 0.5"
+                                    if masks else None),
+            },
+        }
+        written = [f"{n} views {width}x{height}, intrinsics and poses from cameras.npz (OpenCV axes, normalised "
+                   "frame), worldtogt = scale_mat_0",
+                   f"priors: {'linked' if not copy else 'copied'} as-is" if depths else
+                   "priors: none in the scan (run `casa priors` below)"]
+        if masks:
+            written.append(f"masks: {len(masks)} *_mask.npy kept as frames[].foreground_mask")
+        if pairs:
+            aabb = np.asarray(scene_box["aabb"], dtype=np.float64)
+            pts = [box_exit_points(Ks[i], c2ws[i], width, height, aabb) for i in range(n)]
+            rows = covisibility_pairs(Ks, c2ws, width, height, pts)
+            write_pairs(out, rows)
+            meta["pairs"] = "pairs.txt"
+            written.append(f"pairs.txt: {np.mean([len(r) for r in rows]):.1f} source views per view on average "
+                           "(co-visibility of the scene box)")
+        write_meta(out, meta)
+        validate_written(out)
+    except BaseException:
+        abort_output(out)
+        raise
+    commit_output(out, final)
+    out = final
     nxt = []
     if not depths:
         nxt.append(f"casa priors --data {out} --from-dir PRIORS_DIR")

@@ -37,9 +37,9 @@ from typing import Dict, Optional, Tuple
 
 import numpy as np
 
-from .sdf_layout import (DEFAULT_SCENE_BOX, ConversionError, Log, box_exit_points, check_principal_point,
-                         covisibility_pairs, intrinsics4, jsonable, pixel_rays, prepare_output, report,
-                         validate_written, write_meta, write_pairs)
+from .sdf_layout import (DEFAULT_SCENE_BOX, ConversionError, Log, abort_output, begin_output, box_exit_points,
+                         check_principal_point, commit_output, covisibility_pairs, intrinsics4, jsonable,
+                         pixel_rays, report, validate_written, write_meta, write_pairs)
 
 CONVENTIONS = ("opengl", "opencv")
 #: sdfstudio's indoor normalisation margin (metres), used when there are no sparse points
@@ -230,6 +230,8 @@ def convert_nerfstudio(data_dir: Path, output: Path, size: Optional[Tuple[int, i
         if abs(np.linalg.det(rot) - 1.0) > 1e-3 or not np.allclose(rot.T @ rot, np.eye(3), atol=1e-3):
             raise ConversionError(f"{where}: transform_matrix's rotation is not a rotation (det "
                                   f"{np.linalg.det(rot):.4f}); scaled poses are not supported")
+        u_, _, vt_ = np.linalg.svd(rot)  # the nearest rotation: exported poses carry float32 round-off
+        m[:3, :3] = u_ @ vt_
         c2w_cap.append(opengl_to_opencv(m) if convention == "opengl" else m)
         Ks.append(K)
         dists.append(dist)
@@ -262,127 +264,133 @@ def convert_nerfstudio(data_dir: Path, output: Path, size: Optional[Tuple[int, i
     x0, y0, cw, ch = crop_box(w_in, h_in, size)
     w_out, h_out = (cw, ch) if size is None else size
     sx, sy = w_out / cw, h_out / ch
-    out = prepare_output(output, force)
-    frames, K_out, c2w_out, depth_maps = [], [], [], []
-    every = max(1, len(paths) // 10)
-    for i, p in enumerate(paths):
-        img = cv2.imread(str(p), cv2.IMREAD_COLOR)
-        if img is None:
-            raise ConversionError(f"{p}: cannot read the image")
-        if img.shape[:2] != (h_in, w_in):
-            raise ConversionError(f"{p}: image is {img.shape[1]}x{img.shape[0]}, transforms.json says "
-                                  f"{w_in}x{h_in}; point ns-process-data's file_path at full-resolution images")
-        K = Ks[i]
-        if np.any(dists[i] != 0):
-            # cv2 puts pixel centres at integer coordinates: shift K by half a pixel for it
-            k_cv = K.copy()
-            k_cv[:2, 2] -= 0.5
-            img = cv2.undistort(img, k_cv, dists[i], None, k_cv)
-        img = img[y0:y0 + ch, x0:x0 + cw]
-        if (w_out, h_out) != (cw, ch):
-            interp = cv2.INTER_AREA if sx < 1 else cv2.INTER_LINEAR
-            img = cv2.resize(img, (w_out, h_out), interpolation=interp)
-        name = f"{i:06d}_rgb.png"
-        if not cv2.imwrite(str(out / name), img):
-            raise ConversionError(f"could not write {out / name}")
-        k_new = intrinsics4(K[0, 0] * sx, K[1, 1] * sy, (K[0, 2] - x0) * sx, (K[1, 2] - y0) * sy)
-        check_principal_point(k_new, w_out, h_out, f"{tf_path} frames[{i}]",
-                              "; check cx, cy (in pixels of the full image) and --size")
-        pose = c2w_cap[i].copy()
-        pose[:3, 3] = s * (pose[:3, 3] - c)
-        frame = {"rgb_path": name, "camtoworld": pose, "intrinsics": k_new}
-        if use_depth:
-            d = _load_depth(depth_paths[i], depth_unit_scale)
+    final, out = begin_output(output, force)
+    try:
+        frames, K_out, c2w_out, depth_maps = [], [], [], []
+        every = max(1, len(paths) // 10)
+        for i, p in enumerate(paths):
+            img = cv2.imread(str(p), cv2.IMREAD_COLOR)
+            if img is None:
+                raise ConversionError(f"{p}: cannot read the image")
+            if img.shape[:2] != (h_in, w_in):
+                raise ConversionError(f"{p}: image is {img.shape[1]}x{img.shape[0]}, transforms.json says "
+                                      f"{w_in}x{h_in}; point ns-process-data's file_path at full-resolution images")
+            K = Ks[i]
             if np.any(dists[i] != 0):
+                # cv2 puts pixel centres at integer coordinates: shift K by half a pixel for it
                 k_cv = K.copy()
                 k_cv[:2, 2] -= 0.5
-                # nearest-neighbour remap: depth must not be blended across edges
-                maps = cv2.initUndistortRectifyMap(k_cv, dists[i], None, k_cv, (w_in, h_in), cv2.CV_32FC1)
-                d = cv2.resize(d, (w_in, h_in), interpolation=cv2.INTER_NEAREST)
-                d = cv2.remap(d, maps[0], maps[1], interpolation=cv2.INTER_NEAREST)
-            if d.shape != (h_in, w_in):
-                d = cv2.resize(d, (w_in, h_in), interpolation=cv2.INTER_NEAREST)
-            d = d[y0:y0 + ch, x0:x0 + cw]
-            d = cv2.resize(d, (w_out, h_out), interpolation=cv2.INTER_NEAREST)
-            # metres -> capture units -> normalised units
-            d_n = (d / m_scale * s).astype(np.float32)
-            dname = f"{i:06d}_sensor_depth.npy"
-            np.save(out / dname, d_n, allow_pickle=False)
-            frame["sensor_depth_path"] = dname
-            depth_maps.append(d_n.astype(np.float64))
-        frames.append(frame)
-        K_out.append(k_new)
-        c2w_out.append(pose)
-        if (i + 1) % every == 0 or i + 1 == len(paths):
-            log(f"casa convert nerfstudio: {i + 1}/{len(paths)} images")
+                img = cv2.undistort(img, k_cv, dists[i], None, k_cv)
+            img = img[y0:y0 + ch, x0:x0 + cw]
+            if (w_out, h_out) != (cw, ch):
+                interp = cv2.INTER_AREA if sx < 1 else cv2.INTER_LINEAR
+                img = cv2.resize(img, (w_out, h_out), interpolation=interp)
+            name = f"{i:06d}_rgb.png"
+            if not cv2.imwrite(str(out / name), img):
+                raise ConversionError(f"could not write {out / name}")
+            k_new = intrinsics4(K[0, 0] * sx, K[1, 1] * sy, (K[0, 2] - x0) * sx, (K[1, 2] - y0) * sy)
+            check_principal_point(k_new, w_out, h_out, f"{tf_path} frames[{i}]",
+                                  "; check cx, cy (in pixels of the full image) and --size")
+            pose = c2w_cap[i].copy()
+            pose[:3, 3] = s * (pose[:3, 3] - c)
+            frame = {"rgb_path": name, "camtoworld": pose, "intrinsics": k_new}
+            if use_depth:
+                d = _load_depth(depth_paths[i], depth_unit_scale)
+                if np.any(dists[i] != 0):
+                    k_cv = K.copy()
+                    k_cv[:2, 2] -= 0.5
+                    # nearest-neighbour remap: depth must not be blended across edges
+                    maps = cv2.initUndistortRectifyMap(k_cv, dists[i], None, k_cv, (w_in, h_in), cv2.CV_32FC1)
+                    d = cv2.resize(d, (w_in, h_in), interpolation=cv2.INTER_NEAREST)
+                    d = cv2.remap(d, maps[0], maps[1], interpolation=cv2.INTER_NEAREST)
+                if d.shape != (h_in, w_in):
+                    d = cv2.resize(d, (w_in, h_in), interpolation=cv2.INTER_NEAREST)
+                d = d[y0:y0 + ch, x0:x0 + cw]
+                d = cv2.resize(d, (w_out, h_out), interpolation=cv2.INTER_NEAREST)
+                # metres -> capture units -> normalised units
+                d_n = (d / m_scale * s).astype(np.float32)
+                dname = f"{i:06d}_sensor_depth.npy"
+                np.save(out / dname, d_n, allow_pickle=False)
+                frame["sensor_depth_path"] = dname
+                depth_maps.append(d_n.astype(np.float64))
+            frames.append(frame)
+            K_out.append(k_new)
+            c2w_out.append(pose)
+            if (i + 1) % every == 0 or i + 1 == len(paths):
+                log(f"casa convert nerfstudio: {i + 1}/{len(paths)} images")
 
-    scene_box = dict(DEFAULT_SCENE_BOX)
-    scene_box["aabb"] = aabb
-    meta = {
-        "camera_model": "OPENCV",
-        "height": h_out,
-        "width": w_out,
-        "has_mono_prior": False,
-        "has_sensor_depth": bool(use_depth),
-        "worldtogt": worldtogt,
-        "scene_box": scene_box,
-        "frames": frames,
-        "casa_convert": {
-            "source": "nerfstudio",
-            "detected_capture": source,
-            "transforms": str(tf_path),
-            "convention": convention,
-            "normalisation": {"centre": c, "scale": s, "rule": norm_text,
-                              "formula": "x_normalised = scale * (x_capture - centre)"},
-            "metric_scale": metric_scale,
-            "metric_scale_note": metric_note,
-            "gt_frame": ("metric: the capture frame in metres" if metric_scale is not None
-                         else "the capture frame in its own (unknown) units"),
-            "applied_transform": meta_in.get("applied_transform"),
-            "crop": {"x0": x0, "y0": y0, "width": cw, "height": ch, "input_width": w_in, "input_height": h_in},
-            "source_images": [str(f["file_path"]) for f in frames_in],
-        },
-    }
-    written = [f"{len(frames)} views {w_out}x{h_out} (from {w_in}x{h_in}: crop {cw}x{ch} at ({x0}, {y0})"
-               f"{', undistorted' if any(np.any(d != 0) for d in dists) else ''}), OpenCV axes",
-               f"normalisation: {norm_text}",
-               f"worldtogt: metres per capture unit {metric_scale if metric_scale is not None else 'unknown'} "
-               f"({metric_note})"]
-    if use_depth:
-        written.append(f"sensor depth: {len(depth_maps)} *_sensor_depth.npy (normalised z-depth)")
-    if pairs:
+        scene_box = dict(DEFAULT_SCENE_BOX)
+        scene_box["aabb"] = aabb
+        meta = {
+            "camera_model": "OPENCV",
+            "height": h_out,
+            "width": w_out,
+            "has_mono_prior": False,
+            "has_sensor_depth": bool(use_depth),
+            "worldtogt": worldtogt,
+            "scene_box": scene_box,
+            "frames": frames,
+            "casa_convert": {
+                "source": "nerfstudio",
+                "detected_capture": source,
+                "transforms": str(tf_path),
+                "convention": convention,
+                "normalisation": {"centre": c, "scale": s, "rule": norm_text,
+                                  "formula": "x_normalised = scale * (x_capture - centre)"},
+                "metric_scale": metric_scale,
+                "metric_scale_note": metric_note,
+                "gt_frame": ("metric: the capture frame in metres" if metric_scale is not None
+                             else "the capture frame in its own (unknown) units"),
+                "applied_transform": meta_in.get("applied_transform"),
+                "crop": {"x0": x0, "y0": y0, "width": cw, "height": ch, "input_width": w_in, "input_height": h_in},
+                "source_images": [str(f["file_path"]) for f in frames_in],
+            },
+        }
+        written = [f"{len(frames)} views {w_out}x{h_out} (from {w_in}x{h_in}: crop {cw}x{ch} at ({x0}, {y0})"
+                   f"{', undistorted' if any(np.any(d != 0) for d in dists) else ''}), OpenCV axes",
+                   f"normalisation: {norm_text}",
+                   f"worldtogt: metres per capture unit {metric_scale if metric_scale is not None else 'unknown'} "
+                   f"({metric_note})"]
         if use_depth:
-            pts = []
-            for i in range(len(frames)):
-                origin, dirs, dz = pixel_rays(K_out[i], c2w_out[i], w_out, h_out, 8)
-                z = depth_maps[i][::8, ::8].ravel()  # the pixels pixel_rays(..., 8) casts through
-                ok = z > 0
-                pts.append(origin[None] + (z[ok] / dz[ok])[:, None] * dirs[ok])
-            rows = covisibility_pairs(K_out, c2w_out, w_out, h_out, pts, depths=depth_maps)
-            how = "sensor depth"
-        elif points is not None and len(points) >= 10:
-            pts_n = s * (points - c)
-            pts = []
-            for i in range(len(frames)):
-                w2c = np.linalg.inv(c2w_out[i])
-                cam = pts_n @ w2c[:3, :3].T + w2c[:3, 3]
-                uvw = cam @ K_out[i][:3, :3].T
-                with np.errstate(divide="ignore", invalid="ignore"):
-                    u, v = uvw[:, 0] / uvw[:, 2], uvw[:, 1] / uvw[:, 2]
-                inside = (cam[:, 2] > 0) & (u >= 0) & (u < w_out) & (v >= 0) & (v < h_out)
-                pts.append(pts_n[inside])
-            rows = covisibility_pairs(K_out, c2w_out, w_out, h_out, pts)
-            how = "sparse points in each view's frustum"
-        else:
-            pts = [box_exit_points(K_out[i], c2w_out[i], w_out, h_out, aabb) for i in range(len(frames))]
-            rows = covisibility_pairs(K_out, c2w_out, w_out, h_out, pts)
-            how = "where the rays leave the scene box"
-        write_pairs(out, rows)
-        meta["pairs"] = "pairs.txt"
-        written.append(f"pairs.txt: {np.mean([len(r) for r in rows]):.1f} source views per view on average "
-                       f"(co-visibility: {how})")
-    write_meta(out, meta)
-    validate_written(out)
+            written.append(f"sensor depth: {len(depth_maps)} *_sensor_depth.npy (normalised z-depth)")
+        if pairs:
+            if use_depth:
+                pts = []
+                for i in range(len(frames)):
+                    origin, dirs, dz = pixel_rays(K_out[i], c2w_out[i], w_out, h_out, 8)
+                    z = depth_maps[i][::8, ::8].ravel()  # the pixels pixel_rays(..., 8) casts through
+                    ok = z > 0
+                    pts.append(origin[None] + (z[ok] / dz[ok])[:, None] * dirs[ok])
+                rows = covisibility_pairs(K_out, c2w_out, w_out, h_out, pts, depths=depth_maps)
+                how = "sensor depth"
+            elif points is not None and len(points) >= 10:
+                pts_n = s * (points - c)
+                pts = []
+                for i in range(len(frames)):
+                    w2c = np.linalg.inv(c2w_out[i])
+                    cam = pts_n @ w2c[:3, :3].T + w2c[:3, 3]
+                    uvw = cam @ K_out[i][:3, :3].T
+                    with np.errstate(divide="ignore", invalid="ignore"):
+                        u, v = uvw[:, 0] / uvw[:, 2], uvw[:, 1] / uvw[:, 2]
+                    inside = (cam[:, 2] > 0) & (u >= 0) & (u < w_out) & (v >= 0) & (v < h_out)
+                    pts.append(pts_n[inside])
+                rows = covisibility_pairs(K_out, c2w_out, w_out, h_out, pts)
+                how = "sparse points in each view's frustum"
+            else:
+                pts = [box_exit_points(K_out[i], c2w_out[i], w_out, h_out, aabb) for i in range(len(frames))]
+                rows = covisibility_pairs(K_out, c2w_out, w_out, h_out, pts)
+                how = "where the rays leave the scene box"
+            write_pairs(out, rows)
+            meta["pairs"] = "pairs.txt"
+            written.append(f"pairs.txt: {np.mean([len(r) for r in rows]):.1f} source views per view on average "
+                           f"(co-visibility: {how})")
+        write_meta(out, meta)
+        validate_written(out)
+    except BaseException:
+        abort_output(out)
+        raise
+    commit_output(out, final)
+    out = final
     report(log, "convert nerfstudio", out / "meta_data.json", written,
            [f"casa priors --data {out} --from-dir PRIORS_DIR      # or: --depth-normal omnidata",
             f"casa precompute --data {out} --kappa angmf --angmf-checkpoint scannet.pt",

@@ -18,7 +18,7 @@ import math
 import os
 import shutil
 from pathlib import Path
-from typing import Callable, Dict, List, Optional, Sequence
+from typing import Callable, Dict, List, Optional, Sequence, Tuple
 
 import numpy as np
 
@@ -87,21 +87,44 @@ def read_meta_json(folder: Path) -> Dict:
         raise ConversionError(f"{path} is not valid JSON ({err})") from None
 
 
-def prepare_output(output: Path, force: bool) -> Path:
-    """Create the output folder; refuse a non-empty one unless ``force`` and it is a dataset."""
-    output = Path(output).expanduser().absolute()
-    if output.exists() and not output.is_dir():
-        raise ConversionError(f"output {output} exists and is not a folder; choose another --output")
-    if output.is_dir() and any(output.iterdir()):
+def begin_output(output: Path, force: bool) -> Tuple[Path, Path]:
+    """(final folder, hidden staging sibling to write into) for a converter's output.
+
+    The final folder must be absent or empty, or (with ``force``) hold a dataset. Everything is
+    written into the staging folder and :func:`commit_output` renames it into place, so an
+    interrupted or failed conversion never leaves a half-written dataset (nor removes the old one).
+    """
+    final = Path(output).expanduser().absolute()
+    if final.exists() and not final.is_dir():
+        raise ConversionError(f"output {final} exists and is not a folder; choose another --output")
+    if final.is_dir() and any(final.iterdir()):
         if not force:
-            raise ConversionError(f"output folder {output} is not empty; pass --force to replace the dataset "
+            raise ConversionError(f"output folder {final} is not empty; pass --force to replace the dataset "
                                   "in it, or choose another --output")
-        if not (output / META_NAME).is_file():
-            raise ConversionError(f"refusing to replace {output}: it is not empty and has no {META_NAME}; "
+        if not (final / META_NAME).is_file():
+            raise ConversionError(f"refusing to replace {final}: it is not empty and has no {META_NAME}; "
                                   "empty it yourself or choose another --output")
-        shutil.rmtree(output)
-    output.mkdir(parents=True, exist_ok=True)
-    return output
+    final.parent.mkdir(parents=True, exist_ok=True)
+    stage = final.parent / f".{final.name}.convert-tmp-{os.getpid()}"
+    if stage.exists():
+        shutil.rmtree(stage)
+    stage.mkdir()
+    return final, stage
+
+
+def commit_output(stage: Path, final: Path) -> None:
+    """Move the staged dataset to ``final`` (replacing a previous dataset there)."""
+    if final.exists():
+        old = final.parent / f".{final.name}.convert-old-{os.getpid()}"
+        os.replace(final, old)
+        os.replace(stage, final)
+        shutil.rmtree(old)
+    else:
+        os.replace(stage, final)
+
+
+def abort_output(stage: Path) -> None:
+    shutil.rmtree(stage, ignore_errors=True)
 
 
 def place_file(src: Path, dst: Path, copy: bool) -> None:
