@@ -96,3 +96,21 @@ def test_nerfstudio_capture_walkthrough_trains_casa_sdf(src, tmp_path, capsys):
     assert "casa precompute" in capsys.readouterr().out
     meta = train_and_mesh(casa, src, tmp_path / "data", tmp_path, capsys)
     assert meta["has_mono_prior"] is True and meta["casa_priors"]["normal"]["range"] == "signed"
+
+
+def test_readme_walkthrough_commands_parse():
+    """Every `casa ...` line of the README's "Your own data" code blocks is a valid command line."""
+    import shlex
+
+    from casa_plugin.cli import build_parser
+
+    text = (Path(__file__).resolve().parents[1] / "README.md").read_text()
+    section = text.split("## Your own data", 1)[1].split("\n## ", 1)[0]
+    blocks = section.split("```bash")[1:]
+    lines = [ln.strip().lstrip("#").strip() for b in blocks for ln in b.split("```", 1)[0].splitlines()]
+    commands = [shlex.split(ln.split("  #", 1)[0]) for ln in lines if ln.startswith("casa ")]
+    assert {c[1] for c in commands} >= {"convert", "priors", "precompute", "extract-mesh"}
+    parser = build_parser()
+    for argv in commands:
+        args = parser.parse_args(argv[1:])
+        assert callable(args.func), argv
