@@ -246,6 +246,9 @@ def convert_nerfstudio(data_dir: Path, output: Path, size: Optional[Tuple[int, i
     (w_in, h_in), = sizes
     c2w_cap = np.stack(c2w_cap)
     use_depth = sensor_depth and all(p is not None for p in depth_paths)
+    if any(f.get("mask_path") for f in frames_in):
+        log("casa convert nerfstudio: WARNING: frames[].mask_path (camera masks) is not converted; casa-sdf uses "
+            "every pixel")
 
     points = None
     if meta_in.get("ply_file_path"):
