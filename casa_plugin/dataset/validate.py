@@ -48,7 +48,7 @@ CAMERA_MODELS = {"OPENCV": "OPENCV", "OPEN_CV": "OPENCV", "PINHOLE": "PINHOLE"}
 TOP_LEVEL_KEYS = {
     "camera_model", "height", "width", "has_mono_prior", "has_sensor_depth", "has_foreground_mask",
     "has_sparse_sfm_points", "pairs", "pairs_sorted_ascending", "worldtogt", "scene_box", "frames",
-    "casa_synth", "casa_convert", "casa_priors",
+    "casa_synth", "casa_convert", "casa_priors", "external_paths",
 }
 FRAME_KEYS = {
     "rgb_path", "camtoworld", "intrinsics", "mono_depth_path", "mono_normal_path", "sensor_depth_path",

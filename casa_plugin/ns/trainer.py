@@ -34,6 +34,7 @@ from typing import Dict, List, Optional, Tuple, cast
 import torch
 
 from nerfstudio.engine.trainer import TRAIN_INTERATION_OUTPUT, Trainer
+from nerfstudio.utils.decorators import check_main_thread
 from nerfstudio.utils.rich_utils import CONSOLE
 
 CHECKPOINT_PATTERN = re.compile(r"^step-(\d+)\.ckpt$")
@@ -237,10 +238,9 @@ class CasaTrainer(Trainer):
                                      f"not taken ({self._last_checkpoint_text()}). Lower the learning rate")
 
     # ------------------------------------------------------------------ checkpoints
+    @check_main_thread
     def save_checkpoint(self, step: int) -> None:
         """The host's checkpoint, checked for non-finite tensors and written atomically."""
-        if self.local_rank != 0:  # the host's @check_main_thread
-            return
         self.checkpoint_dir.mkdir(parents=True, exist_ok=True)
         ckpt_path: Path = self.checkpoint_dir / f"step-{step:09d}.ckpt"
         pipeline_state = (self.pipeline.module.state_dict() if hasattr(self.pipeline, "module")  # type: ignore
