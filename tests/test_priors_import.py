@@ -141,3 +141,15 @@ def test_cli_prints_detection_and_next_command(dataset, tmp_path, capsys):
     assert main(["priors", "--data", str(dataset), "--from-dir", str(tmp_path / "est")]) == 0
     out = capsys.readouterr().out
     assert "read as disparity" in out and "axes opengl" in out and "next:" in out and "casa precompute" in out
+
+
+def test_constant_depth_without_evidence_is_taken_as_depth_with_a_warning(dataset, tmp_path):
+    """A constant map correlates with nothing: depth by default, said on stdout, recorded as n/a."""
+    meta = json.loads((dataset / "meta_data.json").read_text())
+    (tmp_path / "flat").mkdir()
+    for f in meta["frames"]:
+        np.save(tmp_path / "flat" / f"{Path(f['rgb_path']).stem[:-4]}_depth.npy", np.ones((48, 64), np.float32))
+    lines = []
+    record = import_priors(dataset, tmp_path / "flat", log=lines.append)
+    assert record["depth"]["kind"] == "depth" and record["depth"]["correlation_with_reference"] is None
+    assert any("undecided" in ln for ln in lines) and any("correlation n/a" in ln for ln in lines)

@@ -240,7 +240,8 @@ def _corr(a: np.ndarray, b: np.ndarray) -> float:
     if np.count_nonzero(ok) < 10:
         return float("nan")
     x, y = a[ok] - a[ok].mean(), b[ok] - b[ok].mean()
-    return float(np.sum(x * y) / max(np.sqrt(np.sum(x * x) * np.sum(y * y)), 1e-12))
+    den = float(np.sqrt(np.sum(x * x) * np.sum(y * y)))
+    return float(np.sum(x * y) / den) if den > 1e-12 else float("nan")  # a constant map correlates with nothing
 
 
 # ----------------------------------------------------------------------------- main
@@ -349,7 +350,8 @@ def import_priors(data_dir: Path, from_dir: Path, options: Optional[ImportOption
                                     or (kind == "disparity" and corr > DEPTH_CORRELATION)):
             log(f"casa priors: WARNING: --depth-kind {kind} but the maps correlate {corr:+.2f} with the "
                 f"{'/'.join(sorted(ref_names))}")
-        det["depth"] = {"kind": kind, "correlation_with_reference": corr, "reference": sorted(ref_names),
+        det["depth"] = {"kind": kind, "correlation_with_reference": corr if np.isfinite(corr) else None,
+                        "reference": sorted(ref_names),
                         "depth_scale": opts.depth_scale}
         for i, d in enumerate(raw):
             if kind == "disparity":
@@ -408,6 +410,8 @@ def import_priors(data_dir: Path, from_dir: Path, options: Optional[ImportOption
             ref_used, n_checked = what, n_checked + 1
         if agreement is not None:
             agreement = agreement / n_checked
+            if not np.all(np.isfinite(agreement)):  # no valid depth-derived normal to compare with
+                agreement, ref_used = None, None
         det["normal"] = {"layout": sorted(layouts), "range": rng, "range_evidence": why, "axes": axes,
                          "facing_fraction": facing, "axis_agreement": None if agreement is None else agreement.tolist(),
                          "axis_reference": ref_used}
@@ -429,8 +433,9 @@ def import_priors(data_dir: Path, from_dir: Path, options: Optional[ImportOption
     lines = []
     if "depth" in det:
         d = det["depth"]
+        c = d["correlation_with_reference"]
         lines.append(f"depth: {written_depth} maps -> {OUTPUT_DIRNAME}/*_depth.npy (read as {d['kind']}; correlation "
-                     f"{d['correlation_with_reference']:+.2f} with the {'/'.join(d['reference'])})")
+                     + (f"{c:+.2f}" if c is not None else "n/a") + f" with the {'/'.join(d['reference'])})")
     if "normal" in det:
         nd = det["normal"]
         agree = nd["axis_agreement"]
