@@ -344,12 +344,31 @@ def _old_manifest(data: Path) -> None:
     path.write_text(json.dumps(manifest))
 
 
+def _half_resolution(data: Path) -> None:
+    """The whole dataset at half the size (images, priors, intrinsics, height/width), consistently."""
+    import cv2
+
+    meta = json.loads((data / "meta_data.json").read_text())
+    for frame in meta["frames"]:
+        rgb = data / frame["rgb_path"]
+        cv2.imwrite(str(rgb), cv2.resize(cv2.imread(str(rgb)), (32, 24), interpolation=cv2.INTER_AREA))
+        for key in ("mono_depth_path", "mono_normal_path", "sensor_depth_path", "kappa_path"):
+            path = data / frame[key]
+            np.save(path, np.ascontiguousarray(np.load(path)[..., ::2, ::2]))
+        k = np.asarray(frame["intrinsics"], dtype=np.float64)
+        k[:2, :3] *= 0.5
+        frame["intrinsics"] = k.tolist()
+    meta.update(height=24, width=32)
+    (data / "meta_data.json").write_text(json.dumps(meta))
+
+
 CACHE_CASES = [
     ("pose-edited", lambda d: edit_meta(d, _move_pose), ["stale", "frame 3", "casa precompute --data"]),
     ("intrinsics-edited", lambda d: edit_meta(d, _move_focal), ["stale", "frame 8", "casa precompute --data"]),
     ("pairs-entry-edited", _pairs_file("0 1 2\n1 3\n2 0\n3 1\n4 6\n5 8\n6 4\n7 5\n8 5\n9 4\n"),
      ["stale", "source views", "casa precompute --data"]),
     ("pairs-removed", _pairs(None), ["stale", "'pairs'", "casa precompute --data"]),
+    ("image-size-changed", _half_resolution, ["cached maps are 64x48", "images are 32x24", "--force"]),
     ("old-cache-without-cameras", _old_manifest, ["older casa precompute", "--force"]),
     ("manifest-deleted", lambda d: (d / "casa_uncertainty" / "manifest.json").unlink(),
      ["no SAUA uncertainty cache", "create it with: casa precompute --data"]),
