@@ -76,6 +76,18 @@ def test_strict_loading_from_a_lightning_checkpoint_file(depth_model, tmp_path):
         assert torch.equal(loaded(x), depth_model(x))
     assert not loaded.training and loaded.task == "depth"
 
+    # casa priors --checkpoint FOLDER finds the official file name (only the depth model here)
+    from casa_plugin.cli import main
+    from casa_plugin.synth import generate_dataset
+
+    data = generate_dataset(tmp_path / "scene", preset="tiny", seed=2, width=32, height=32, num_views=2,
+                            verbose=False)
+    assert main(["priors", "--data", str(data), "--depth-normal", "omnidata", "--checkpoint", str(tmp_path),
+                 "--device", "cpu"]) == 0
+    meta = json.loads((data / "meta_data.json").read_text())
+    assert meta["casa_priors"]["depth_checkpoint"] == str(path) and meta["casa_priors"]["normal_checkpoint"] is None
+    assert np.load(data / meta["frames"][0]["mono_depth_path"]).shape == (32, 32)
+
 
 def test_loading_refuses_what_does_not_match(depth_model, normal_model):
     ckpt = lightning(depth_model)

@@ -1,6 +1,7 @@
 """``casa priors``: write the canonical monocular priors of a dataset.
 
     casa priors --data DIR --from-dir PRIORS          # maps from any estimator (.npy / .png)
+    casa priors --data DIR --depth-normal omnidata --checkpoint pretrained_models/   # both official files
     casa priors --data DIR --depth-normal omnidata \\
         --depth-checkpoint omnidata_dpt_depth_v2.ckpt --normal-checkpoint omnidata_dpt_normal_v2.ckpt
 
@@ -36,6 +37,9 @@ def add_parser(subparsers) -> None:
                    help="z-depth or inverse depth (Depth-Anything, MiDaS); default: detected")
     g.add_argument("--depth-scale", type=float, default=1.0, help="multiplies stored depth values (default: 1)")
     o = p.add_argument_group("--depth-normal omnidata")
+    o.add_argument("--checkpoint", type=Path, default=None, metavar="PATH",
+                   help="a folder holding omnidata_dpt_depth_v2.ckpt and/or omnidata_dpt_normal_v2.ckpt (the official "
+                        "names), or one checkpoint file (its task is read from it)")
     o.add_argument("--depth-checkpoint", type=Path, default=None, help="local omnidata_dpt_depth_v2.ckpt")
     o.add_argument("--normal-checkpoint", type=Path, default=None, help="local omnidata_dpt_normal_v2.ckpt")
     o.add_argument("--device", default=None, help="cpu or cuda (default: cuda when available)")
@@ -62,12 +66,13 @@ def run(args) -> int:
     except ImportError:
         raise CasaError("--depth-normal omnidata is not available in this installation; compute the priors with "
                         "another tool and import them with --from-dir") from None
-    if args.depth_checkpoint is None and args.normal_checkpoint is None:
-        raise CasaError("--depth-normal omnidata needs --depth-checkpoint and/or --normal-checkpoint (local files: "
+    if args.depth_checkpoint is None and args.normal_checkpoint is None and args.checkpoint is None:
+        raise CasaError("--depth-normal omnidata needs --checkpoint, --depth-checkpoint or --normal-checkpoint (local files: "
                         "omnidata_dpt_depth_v2.ckpt, omnidata_dpt_normal_v2.ckpt)")
     try:
         write_omnidata_priors(args.data, depth_checkpoint=args.depth_checkpoint,
-                              normal_checkpoint=args.normal_checkpoint, device=args.device)
+                              normal_checkpoint=args.normal_checkpoint, checkpoint=args.checkpoint,
+                              device=args.device)
     except (OmnidataError, ConversionError) as err:
         raise CasaError(str(err)) from None
     return 0

@@ -36,11 +36,19 @@ def _device(device: Optional[str]) -> str:
     return str(device)
 
 
+def _official(folder: Path, task: str) -> Optional[Path]:
+    path = folder / f"omnidata_dpt_{task}_v2.ckpt"
+    return path if path.is_file() else None
+
+
 def write_omnidata_priors(data_dir: Path, depth_checkpoint: Optional[Path] = None,
-                          normal_checkpoint: Optional[Path] = None, device: Optional[str] = None,
+                          normal_checkpoint: Optional[Path] = None, checkpoint: Optional[Path] = None,
+                          device: Optional[str] = None,
                           input_size: int = INPUT_SIZE, models: Optional[Dict] = None, log=print) -> Dict:
     """Run the Omnidata models on every image of ``data_dir`` and write the canonical priors.
 
+    ``checkpoint``: a folder holding the official ``omnidata_dpt_{depth,normal}_v2.ckpt`` (either or
+    both), or one checkpoint file whose task is read from its last layer.
     ``models`` ({"depth": DPTHybrid, "normal": DPTHybrid}) replaces loading from checkpoints
     (tests). ``input_size`` is the network input side (384: the official one). Returns the
     ``casa_priors`` record.
@@ -61,6 +69,22 @@ def write_omnidata_priors(data_dir: Path, depth_checkpoint: Optional[Path] = Non
         raise OmnidataError(f"input size {input_size} must be a multiple of 32")
     dev = _device(device)
     nets = dict(models or {})
+    if checkpoint is not None:
+        checkpoint = Path(checkpoint)
+        if checkpoint.is_dir():
+            depth_checkpoint = depth_checkpoint or _official(checkpoint, "depth")
+            normal_checkpoint = normal_checkpoint or _official(checkpoint, "normal")
+            if depth_checkpoint is None and normal_checkpoint is None:
+                raise OmnidataError(f"{checkpoint}: no omnidata_dpt_depth_v2.ckpt or omnidata_dpt_normal_v2.ckpt in "
+                                    "this folder")
+        else:
+            log(f"casa priors: loading the Omnidata model in {checkpoint}")
+            net = load_omnidata(checkpoint, task="auto", device=dev)
+            nets[net.task] = net
+            if net.task == "depth":
+                depth_checkpoint = checkpoint
+            else:
+                normal_checkpoint = checkpoint
     for task, ckpt in (("depth", depth_checkpoint), ("normal", normal_checkpoint)):
         if task not in nets and ckpt is not None:
             log(f"casa priors: loading the Omnidata {task} model from {ckpt}")
