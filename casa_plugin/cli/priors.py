@@ -27,7 +27,8 @@ def add_parser(subparsers) -> None:
     g.add_argument("--depth-name", default=None, metavar="TEMPLATE",
                    help="depth file name without extension, e.g. '{stem}_depth' or 'depth/{name}' ({stem} = RGB "
                         "stem without _rgb, {name} = RGB stem); default: tries the usual names")
-    g.add_argument("--normal-name", default=None, metavar="TEMPLATE", help="normal file name template (as --depth-name)")
+    g.add_argument("--normal-name", default=None, metavar="TEMPLATE",
+                   help="normal file name template (as --depth-name)")
     g.add_argument("--normal-range", default="auto", choices=["auto", "signed", "unsigned"],
                    help="normals stored in [-1, 1] (signed) or as (n + 1) / 2 (unsigned); default: detected")
     g.add_argument("--normal-axes", default="auto", choices=["auto", "opencv", "opengl"],
@@ -67,8 +68,8 @@ def run(args) -> int:
         raise CasaError("--depth-normal omnidata is not available in this installation; compute the priors with "
                         "another tool and import them with --from-dir") from None
     if args.depth_checkpoint is None and args.normal_checkpoint is None and args.checkpoint is None:
-        raise CasaError("--depth-normal omnidata needs --checkpoint, --depth-checkpoint or --normal-checkpoint (local files: "
-                        "omnidata_dpt_depth_v2.ckpt, omnidata_dpt_normal_v2.ckpt)")
+        raise CasaError("--depth-normal omnidata needs --checkpoint, --depth-checkpoint or --normal-checkpoint "
+                        "(local files: omnidata_dpt_depth_v2.ckpt, omnidata_dpt_normal_v2.ckpt)")
     try:
         write_omnidata_priors(args.data, depth_checkpoint=args.depth_checkpoint,
                               normal_checkpoint=args.normal_checkpoint, checkpoint=args.checkpoint,
