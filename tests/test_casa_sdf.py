@@ -311,3 +311,37 @@ def test_static_schedules_against_a_hand_written_loss(tiny_with_caches, tmp_path
     assert torch.allclose(losses["normal_loss"], 0.7 * (w * l_n).mean(), rtol=1e-6, atol=0)
     assert torch.allclose(losses["depth_loss"], 0.3 * (w * l_d).mean(), rtol=1e-6, atol=0)
     assert 0 < float(w.mean()) < 1  # the weights are not trivially 0 or 1 here
+
+
+def test_foreground_mask_drops_the_prior_losses_where_it_is_off(tiny_dataset, tmp_path):
+    """MonoSDF's *_mask.npy (converted to foreground_mask): no depth/normal prior loss where mask <= 0.5."""
+    import json
+    import shutil
+
+    import numpy as np
+
+    data = tmp_path / "masked"
+    shutil.copytree(tiny_dataset, data)
+    meta = json.loads((data / "meta_data.json").read_text())
+    h, w = meta["height"], meta["width"]
+    mask = np.zeros((h, w), dtype=bool)
+    mask[:, w // 2:] = True  # priors only on the right half
+    for i, frame in enumerate(meta["frames"]):
+        np.save(data / f"{i:06d}_mask.npy", mask)
+        frame["foreground_mask"] = f"{i:06d}_mask.npy"
+    (data / "meta_data.json").write_text(json.dumps(meta))
+
+    model_h = harness("casa-monosdf", data, tmp_path, PAPER_FORMS)
+    model = model_h.pipeline.model
+    seed_everything(2)
+    ray_bundle, batch = model_h.pipeline.datamanager.next_train(3)
+    x = batch["indices"][:, 2]
+    assert torch.equal(batch["prior_mask"].reshape(-1).cpu(), (x >= w // 2).float().cpu())
+    assert 0 < float(batch["prior_mask"].mean()) < 1
+    outputs = model(ray_bundle)
+    losses = model.get_loss_dict(outputs, batch)
+    per_ray = model.prior_losses_per_ray(outputs, batch)
+    m = batch["prior_mask"].reshape(-1).to(per_ray["normal_loss"].device)
+    lam_n = model.config.mono_normal_loss_mult
+    assert torch.allclose(losses["normal_loss"], lam_n * (m * per_ray["normal_loss"]).mean())
+    assert not torch.allclose(losses["normal_loss"], lam_n * per_ray["normal_loss"].mean())

@@ -61,6 +61,8 @@ PRIOR_KEYS = {
     "mono_normal_path": ("mono normal prior", lambda h, w: (3, h, w)),
     "sensor_depth_path": ("sensor depth", lambda h, w: (h, w)),
     "kappa_path": ("kappa", lambda h, w: (h, w)),
+    # MonoSDF's *_mask.npy: the depth/normal prior losses apply where mask > 0.5 (bool, int or float)
+    "foreground_mask": ("prior mask", lambda h, w: (h, w)),
 }
 PATH_KEYS = ("rgb_path",) + tuple(PRIOR_KEYS)
 
@@ -146,7 +148,8 @@ def check_prior_header(path: Path, key: str, shape: Tuple[int, ...], where: str 
         raise DataFormatError(f"{at}{path}: {what} file is {suffix or 'without extension'}: unsupported, only .npy "
                               f"is read{hint}")
     file_shape, dtype = npy_header(path, at)
-    _require(dtype.kind == "f", f"{at}{path}: {what} has dtype {dtype}, expected a float array (float32); convert "
+    _require(dtype.kind == "f" or (key == "foreground_mask" and dtype.kind in "biu"),
+             f"{at}{path}: {what} has dtype {dtype}, expected a float array (float32); convert "
              "it, e.g. array.astype(numpy.float32) in the right units")
     _require(file_shape == tuple(shape), f"{at}{path}: {what} has shape {file_shape}, expected {tuple(shape)} "
              f"(from height/width in {META_NAME})")

@@ -44,7 +44,10 @@ class CasaDataParserConfig(DataParserConfig):
     include_mono_prior: bool = True
     """Load the monocular depth and normal priors (mono_depth_path / mono_normal_path)."""
     include_sensor_depth: bool = True
-    """Load sensor depth when the dataset has it (used for evaluation images only, never as a loss)."""
+    """Load sensor depth when the dataset has it (a loss only with --pipeline.model.sensor-depth-loss-mult > 0)."""
+    include_prior_mask: bool = True
+    """Use the frames' foreground_mask (MonoSDF's *_mask.npy) when every frame has one: no depth/normal prior
+    loss on pixels where mask <= 0.5, as MonoSDF does."""
     scale_factor: float = 1.0
     """Extra scale applied to the data frame (recorded as dataparser_scale)."""
     eval_every: int = 8
@@ -111,6 +114,7 @@ class CasaDataParser(DataParser):
                 "depth_filenames": paths("mono_depth_path") if self.config.include_mono_prior else None,
                 "normal_filenames": paths("mono_normal_path") if self.config.include_mono_prior else None,
                 "sensor_depth_filenames": paths("sensor_depth_path") if has_sensor else None,
+                "prior_mask_filenames": paths("foreground_mask") if self.config.include_prior_mask else None,
                 "kappa_filenames": paths("kappa_path"),
                 # rotations of the OpenCV camera frames, for rotating camera-frame normal priors
                 "camera_rotations_opencv": torch.tensor(c2w_opencv[:, :3, :3], dtype=torch.float32),
@@ -131,10 +135,15 @@ def homogeneous_intrinsics(k) -> np.ndarray:
     return k[:3, :3]
 
 
+#: batch key of the per-pixel prior mask (1 = the depth/normal priors apply, 0 = MonoSDF's mask <= 0.5)
+PRIOR_MASK = "prior_mask"
+
+
 class CasaSDFDataset(InputDataset):
     """Images plus per-pixel priors: ``depth`` (H,W) mono depth, ``normal`` (H,W,3) world-frame
     mono normal (decoded from Omnidata's [0,1] storage and rotated by the camera rotation),
-    and ``sensor_depth`` (H,W) in field units when the dataset has it.
+    ``sensor_depth`` (H,W) in field units when the dataset has it, and ``prior_mask`` (H,W) in
+    {0, 1} when every frame has a ``foreground_mask``.
 
     Every array is checked on load (shape, finiteness) with an error naming the file.
     """
@@ -146,6 +155,7 @@ class CasaSDFDataset(InputDataset):
         self.depth_filenames = self.metadata.get("depth_filenames")
         self.normal_filenames = self.metadata.get("normal_filenames")
         self.sensor_depth_filenames = self.metadata.get("sensor_depth_filenames")
+        self.prior_mask_filenames = self.metadata.get("prior_mask_filenames")
         self.rotations = self.metadata["camera_rotations_opencv"]
         self.depth_scale_to_field = float(self.metadata.get("depth_scale_to_field", 1.0))
 
@@ -168,6 +178,9 @@ class CasaSDFDataset(InputDataset):
         if self.sensor_depth_filenames is not None:
             depth = self._load_map(self.sensor_depth_filenames[idx], "sensor_depth_path", (h, w), idx)
             out["sensor_depth"] = torch.from_numpy(depth * self.depth_scale_to_field)
+        if self.prior_mask_filenames is not None:
+            mask = self._load_map(self.prior_mask_filenames[idx], "foreground_mask", (h, w), idx)
+            out[PRIOR_MASK] = torch.from_numpy((mask > 0.5).astype(np.float32))  # MonoSDF's rule
         return out
 
 

@@ -24,6 +24,7 @@ from nerfstudio.utils import colormaps
 from nerfstudio.utils.rich_utils import CONSOLE
 
 from casa_plugin.core import priors
+from casa_plugin.ns.data import PRIOR_MASK
 from casa_plugin.ns.field import CasaSDFFieldConfig
 
 
@@ -190,6 +191,11 @@ class CasaMonoSDFModel(NeuSModel):
         loss_dict["eikonal_loss"] = priors.eikonal_loss(outputs["eik_grad"]).mean() * self.config.eikonal_loss_mult
         per_ray = self.prior_losses_per_ray(outputs, batch)
         weights = self.prior_weights(outputs, batch)
+        # MonoSDF's foreground_mask: no prior loss where mask <= 0.5 (the per-image depth alignment still
+        # sees the masked rays; MonoSDF also leaves them out of its scale-shift fit)
+        if PRIOR_MASK in batch:
+            mask = batch[PRIOR_MASK].to(self.device).reshape(-1)
+            weights = mask if weights is None else weights * mask
         mults = {"normal_loss": self.config.mono_normal_loss_mult, "depth_loss": self.config.mono_depth_loss_mult}
         for name, loss in per_ray.items():
             weighted = loss if weights is None else weights * loss
