@@ -12,7 +12,7 @@ import torch
 from casa_plugin.angmf import AngMF, AngMFCheckpointError, expected_angular_error, load_angmf, predict_normal_kappa
 from casa_plugin.angmf.model import AngMFDecoder, activate, detect_architecture
 
-#: (key, shape) facts of the official layout (protocols §4)
+#: (key, shape) facts of the official AngMF checkpoints' layout
 LAYOUT = {
     "decoder.conv2.weight": (2048, 2048, 1, 1),
     "decoder.up1._net.0.weight": (1024, 2224, 3, 3),

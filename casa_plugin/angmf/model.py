@@ -1,4 +1,4 @@
-"""The AngMF network, written from its published description (protocols §4), laid out so that
+"""The AngMF network, written from its published description (the AngMF paper and its released checkpoints' layout), laid out so that
 the official checkpoints load strictly.
 
 Checkpoint: ``{'model': state_dict, 'iter': n}``; keys may carry a ``module.`` prefix

@@ -11,7 +11,7 @@ Conventions (shared with the rest of the plugin):
 * depths are z-depths in the scene's (normalised) frame;
 * images are single-channel (luma, :func:`rgb_to_gray`) in [0, 1].
 
-SSIM (NeuralWarp's form, protocols §6): 11 x 11 patches, an 11-tap Gaussian window with
+SSIM (NeuralWarp's form, the patch SSIM of its evaluation code): 11 x 11 patches, an 11-tap Gaussian window with
 sigma 1.5 (normalised to sum 1), C1 = 0.01^2, C2 = 0.03^2, ONE value per patch::
 
     mu_x = sum_k w_k x_k,  s_x^2 = sum_k w_k x_k^2 - mu_x^2,  s_xy = sum_k w_k x_k y_k - mu_x mu_y

@@ -29,7 +29,7 @@ PAIRS_NAME = "pairs.txt"
 MAX_PAIRS, MIN_COVISIBILITY = 8, 0.05
 #: a point is hidden from a view when its z-depth exceeds (1 + this) x the view's depth at its pixel
 OCCLUSION_TOLERANCE = 0.05
-#: protocols §1: the scene box of MonoSDF-normalised indoor scenes
+#: the scene box of MonoSDF-normalised indoor scenes (the scene fits the unit cube; sdfstudio writes the same)
 DEFAULT_SCENE_BOX = {"aabb": [[-1.0, -1.0, -1.0], [1.0, 1.0, 1.0]], "near": 0.05, "far": 2.5, "radius": 1.0,
                      "collider_type": "box"}
 

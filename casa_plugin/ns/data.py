@@ -1,7 +1,7 @@
 """Data side of the plugin: the ``casa-data`` dataparser, its dataset, and a single-image pixel sampler.
 
-Input is the sdfstudio / MonoSDF layout (``meta_data.json``; see ``README.md`` and
-``shared/reference/protocols.md`` §1). Unlike nerfstudio's ``sdfstudio-data`` parser, this
+Input is the sdfstudio / MonoSDF layout (``meta_data.json``: per frame an OpenCV camtoworld in the
+normalised frame, intrinsics and the prior paths; see ``README.md``). Unlike nerfstudio's ``sdfstudio-data`` parser, this
 one never re-orients the poses: the field frame equals the data frame up to a recorded
 transform (identity and scale 1 unless ``--scale-factor`` says otherwise), and the
 data->metric transform ``worldtogt`` is carried in the dataparser outputs' metadata and in
