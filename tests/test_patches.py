@@ -6,7 +6,8 @@
 * applied to a copy of the affected files, the result still compiles, and all patches stack;
 * the patched modules (loaded from the copy, the installed package is never modified) behave as the
   headers claim: SDFField builds without tinycudann, marching cubes runs on CPU with small
-  resolutions, SurfaceModel builds offline without LPIPS, and the mono depth loss takes any batch.
+  resolutions, SurfaceModel builds offline without LPIPS, the mono depth loss takes any batch, and
+  the multi-process launch and the pipeline's DDP wrap work on CPU (gloo).
 """
 
 from __future__ import annotations
@@ -33,6 +34,7 @@ EXPECTED = [
     "0002-marching-cubes-device.patch",
     "0003-surface-model-offline-lpips.patch",
     "0004-mono-depth-loss-any-batch.patch",
+    "0006-distributed-cpu-gloo.patch",
 ]
 
 
@@ -392,3 +394,61 @@ def test_patched_mono_depth_loss_any_batch_size(patched_surface_model, monkeypat
         batch = {"image": torch.rand(n, 3), "depth": torch.rand(n)}
         losses = model.get_loss_dict(outputs, batch)
         assert "depth_loss" in losses and torch.isfinite(losses["depth_loss"]), n
+
+
+@pytest.mark.skipif(EXPECTED[4] not in [p.name for p in PATCHES], reason="patch 0006 missing")
+def test_patched_distributed_worker_and_ddp_wrap_run_on_cpu_gloo(tmp_path: Path, monkeypatch):
+    """The patched launcher starts a gloo process group without CUDA, and inside it the patched
+    VanillaPipeline wraps a CPU model in DDP (here one process that a 2-process pipeline runs in);
+    the installed ones refuse both (negative controls)."""
+    import torch
+    import torch.distributed as dist
+    from torch import nn
+    from torch.nn.parallel import DistributedDataParallel as DDP
+
+    from nerfstudio.pipelines import base_pipeline as host_pipeline
+    from nerfstudio.scripts import train as host_train
+    from nerfstudio.utils import comms
+
+    root = _patched_tree(tmp_path, [EXPECTED[4]])
+    train_mod = _load(root / "nerfstudio/scripts/train.py", "_casa_patched_train", monkeypatch)
+    pipe_mod = _load(root / "nerfstudio/pipelines/base_pipeline.py", "_casa_patched_base_pipeline", monkeypatch)
+    monkeypatch.setattr(comms, "LOCAL_PROCESS_GROUP", None)
+
+    class _Dataset(list):
+        scene_box = None
+        metadata: dict = {}
+
+    class _DataManager(nn.Module):
+        train_dataset = _Dataset([0, 1])
+
+    class _Part:  # stands for config.datamanager / config.model: setup(**kwargs) builds the part
+        def __init__(self, build):
+            self.build = build
+
+        def setup(self, **kwargs):
+            return self.build()
+
+    config = types.SimpleNamespace(datamanager=_Part(_DataManager), model=_Part(lambda: nn.Linear(3, 1)))
+    seen = {}
+
+    def main_func(local_rank, world_size, cfg, global_rank):
+        assert dist.is_initialized() and dist.get_backend() == "gloo"
+        with pytest.raises(ValueError, match="device_ids"):
+            host_pipeline.VanillaPipeline(config, device="cpu", world_size=2, local_rank=1)
+        pipe = pipe_mod.VanillaPipeline(config, device="cpu", world_size=2, local_rank=1)
+        assert isinstance(pipe._model, DDP) and isinstance(pipe.model, nn.Linear)
+        pipe._model(torch.ones(4, 3)).sum().backward()
+        seen["grad"] = pipe.model.weight.grad.clone()
+
+    if not torch.cuda.is_available():
+        with pytest.raises(AssertionError, match="cuda"):
+            host_train._distributed_worker(0, main_func, 1, 1, 0, f"file://{tmp_path / 'host-pg'}", None,
+                                           device_type="cpu")
+        assert not dist.is_initialized()
+    try:
+        train_mod._distributed_worker(0, main_func, 1, 1, 0, f"file://{tmp_path / 'pg'}", None, device_type="cpu")
+    finally:
+        if dist.is_initialized():
+            dist.destroy_process_group()
+    assert torch.equal(seen["grad"], torch.full((1, 3), 4.0))  # d/dW sum(W x + b) over 4 rows of ones

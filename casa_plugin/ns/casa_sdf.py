@@ -196,7 +196,10 @@ class CasaSDFModel(CasaMonoSDFModel):
         return record
 
     def _write_run_json(self, name: str, record: Dict) -> None:
-        if self.run_dir is None:
+        from nerfstudio.utils import comms
+
+        # multi-process training: the run folder's files come from rank 0 (as nerfstudio's checkpoints)
+        if self.run_dir is None or not comms.is_main_process():
             return
         from casa_plugin.saua_cache import atomic_write_json
 

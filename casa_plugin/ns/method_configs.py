@@ -25,6 +25,7 @@ from casa_plugin.ns.data import CasaDataParserConfig
 from casa_plugin.ns.datamanager import CasaDataManagerConfig
 from casa_plugin.ns.casa_sdf import CasaSDFModelConfig
 from casa_plugin.ns.model import CasaMonoSDFModelConfig
+from casa_plugin.ns.pipeline import CasaPipeline
 from casa_plugin.ns.uncertainty import CasaUncertaintyDataManagerConfig
 from casa_plugin.ns.schedulers import WarmupCosineSchedulerConfig
 from casa_plugin.ns.trainer import CasaTrainer
@@ -52,6 +53,7 @@ def monosdf_trainer_config(method_name: str = "casa-monosdf", model: Optional[Ca
         mixed_precision=False,
         machine=MachineConfig(device_type=default_device()),
         pipeline=VanillaPipelineConfig(
+            _target=CasaPipeline,  # its DDP wrap also works on CPU (gloo); casa_plugin.ns.pipeline
             datamanager=CasaDataManagerConfig(
                 dataparser=CasaDataParserConfig(),
                 train_num_rays_per_batch=1024,

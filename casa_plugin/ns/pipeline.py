@@ -1,0 +1,52 @@
+"""The casa methods' pipeline: nerfstudio's ``VanillaPipeline`` whose multi-process wrap also works on CPU.
+
+nerfstudio 1.1.5 wraps the model with ``DDP(model, device_ids=[local_rank], ...)`` and waits on
+``dist.barrier(device_ids=[local_rank])`` whenever ``world_size > 1``. ``device_ids`` is right for
+a model on one GPU (NCCL), but torch refuses it for a CPU module ("device_ids ... only work with
+single-device/multiple-device GPU modules"), so a gloo run on CPU fails before its first step.
+
+Here, for a model that is not on CUDA, the host builds the pipeline as for a single process (the
+same datamanager and model; the only use nerfstudio makes of ``world_size`` there is the number
+of image-loading threads, 4 per process instead of 4 x world_size, which suits a CPU) and the model
+is then wrapped exactly as the host does it but without device ids: ``DDP(model, find_unused_parameters=True)`` (parameters and buffers are
+broadcast from rank 0; gradients are all-reduced over gloo in every backward pass). On CUDA the
+host's code runs unchanged. ``patches/0006-distributed-cpu-gloo.patch`` is the same fix upstream.
+
+It is a subclass selected by the method configs (``VanillaPipelineConfig._target``): the wrap
+happens at the end of the host's ``__init__``, where no callback can reach.
+"""
+
+from __future__ import annotations
+
+import typing
+from typing import Literal, Optional
+
+import torch
+import torch.distributed as dist
+from torch.nn.parallel import DistributedDataParallel as DDP
+
+from nerfstudio.models.base_model import Model
+from nerfstudio.pipelines.base_pipeline import VanillaPipeline, VanillaPipelineConfig
+
+
+def _is_cuda(device) -> bool:
+    return torch.device(device).type == "cuda"
+
+
+class CasaPipeline(VanillaPipeline):
+    """VanillaPipeline with a DDP wrap that also works for a CPU model (gloo); see the module doc."""
+
+    def __init__(self, config: VanillaPipelineConfig, device: str, test_mode: Literal["test", "val", "inference"] = "val",
+                 world_size: int = 1, local_rank: int = 0, grad_scaler: Optional[object] = None) -> None:
+        if world_size <= 1 or _is_cuda(device):
+            super().__init__(config, device, test_mode=test_mode, world_size=world_size, local_rank=local_rank,
+                             grad_scaler=grad_scaler)
+            return
+        # the host's construction as one process (it would wrap with device_ids=[local_rank] otherwise)
+        super().__init__(config, device, test_mode=test_mode, world_size=1, local_rank=local_rank,
+                         grad_scaler=grad_scaler)
+        self.world_size = world_size
+        self.datamanager.world_size = world_size
+        self._model = typing.cast(Model, DDP(self._model, find_unused_parameters=True))
+        dist.barrier()
+
