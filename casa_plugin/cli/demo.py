@@ -1,10 +1,13 @@
-"""``casa demo`` (= ``make demo``): the whole pipeline on an embedded synthetic scene, on CPU.
+"""``casa demo`` (= ``make demo``): the whole method on an embedded synthetic scene, on CPU.
 
 1. ``casa synth --preset room`` at a CPU-sized resolution (ground truth included);
-2. ``casa train --recipe cpu`` of ``casa-monosdf`` (about 10-15 minutes on 2 cores);
-3. ``casa extract-mesh`` in the metric GT frame;
-4. ``casa eval`` (ScanNet protocol, frustum-depth culling, region-aware F-scores, error maps) and a
-   report (``report.md`` / ``report.json``): Acc, Comp, Prec, Recall, F-score at 5 cm, timings.
+2. ``casa precompute --kappa synthetic``: SAUA's U_sem / U_photo caches;
+3. ``casa train --recipe cpu`` of ``casa-sdf`` with the flags of one row of the components table
+   (``--row``, default :data:`DEMO_ROW`, the configuration our study picked; see docs/results);
+4. ``casa extract-mesh`` in the metric GT frame;
+5. ``casa eval`` (ScanNet protocol, frustum-depth culling, region-aware and thin-part scores, error
+   maps) and a report (``report.md`` / ``report.json``) that sets the result beside the Baseline's
+   figure of docs/results at the same scene and budget, with both error maps.
 Everything lands in one folder (``--output``, default ``demo_output``).
 """
 
@@ -15,10 +18,15 @@ import json
 import platform
 import time
 from pathlib import Path
+from typing import Dict, Optional
+
+
+#: the components-table row the demo trains (its flags live in configs/ablation/components.toml)
+DEMO_ROW = "Full (matched, ours)"
 
 
 def add_parser(subparsers) -> None:
-    p = subparsers.add_parser("demo", help="synthetic room -> train casa-monosdf (cpu recipe) -> mesh -> report",
+    p = subparsers.add_parser("demo", help="synthetic room -> SAUA caches -> train casa-sdf (cpu recipe) -> mesh -> report",
                               description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--output", type=Path, default=Path("demo_output"), help="folder for everything (default: %(default)s)")
     p.add_argument("--preset", default="room", choices=["room", "tiny"], help="synthetic scene (default: %(default)s)")
@@ -26,7 +34,24 @@ def add_parser(subparsers) -> None:
     p.add_argument("--max-num-iterations", type=int, default=None, help="override the recipe's iteration count")
     p.add_argument("--resolution", type=int, default=256, help="marching-cubes grid (default: %(default)s)")
     p.add_argument("--fresh", action="store_true", help="retrain even if a finished run exists in --output")
+    p.add_argument("--row", default=DEMO_ROW, help="components-table row to train (default: %(default)s); "
+                                                   "`casa ablate --list --table components` lists them")
     p.set_defaults(func=run)
+
+
+def _reference(preset: str, seed: int, iterations: int) -> Optional[Dict]:
+    """The Baseline's figures from docs/results (a source checkout) for this scene and budget, or None."""
+    from casa_plugin.recipes import recipes_dir
+
+    path = recipes_dir().parent / "docs" / "results" / "demo_reference.json"
+    if not path.is_file():
+        return None
+    ref = json.loads(path.read_text())
+    if (ref.get("preset"), ref.get("seed"), ref.get("iterations")) != (preset, seed, iterations):
+        return None
+    if ref.get("error_map"):
+        ref["error_map"] = str(path.parent / ref["error_map"])
+    return ref
 
 
 def _stage(text: str) -> None:
@@ -46,18 +71,37 @@ def run(args) -> int:
     data = out / f"data-{args.preset}-seed{args.seed}"
     t0 = time.time()
     if (data / "meta_data.json").is_file():
-        _stage(f"1/4 synthetic scene: reusing {data}")
+        _stage(f"1/5 synthetic scene: reusing {data}")
     else:
-        _stage(f"1/4 synthesising '{args.preset}' (seed {args.seed}) -> {data}")
+        _stage(f"1/5 synthesising '{args.preset}' (seed {args.seed}) -> {data}")
         generate_dataset(data, preset=args.preset, seed=args.seed)
     timings["synth_s"] = round(time.time() - t0, 1)
 
-    _stage("2/4 training casa-monosdf with the cpu recipe")
-    extra = [] if args.max_num_iterations is None else [
+    from casa_plugin.ablation import load_table
+
+    rows = {r["name"]: r for r in load_table("components")["rows"]}
+    if args.row not in rows or rows[args.row].get("xi_constant_from"):
+        raise CasaError(f"--row {args.row!r}: choose a components row that stands alone: "
+                        + ", ".join(repr(n) for n, r in rows.items() if not r.get("xi_constant_from")))
+    row = rows[args.row]
+    method = row["method"]
+    if method == "casa-sdf" and not (data / "casa_uncertainty" / "manifest.json").is_file():
+        _stage("2/5 SAUA caches (casa precompute --kappa synthetic)")
+        from casa_plugin.cli import main as casa_main
+
+        t0 = time.time()
+        if casa_main(["precompute", "--data", str(data), "--kappa", "synthetic"]) != 0:
+            raise CasaError("casa precompute failed")
+        timings["precompute_s"] = round(time.time() - t0, 1)
+    else:
+        _stage("2/5 SAUA caches: reusing them")
+
+    _stage(f"3/5 training {method} ({args.row}) with the cpu recipe")
+    extra = list(row["argv"]) + ([] if args.max_num_iterations is None else [
         "--max-num-iterations", str(args.max_num_iterations),
-        "--optimizers.fields.scheduler.max-steps", str(args.max_num_iterations)]
-    argv = trainer_argv("casa-monosdf", "cpu", data, out / "runs", "demo", "run", extra)
-    config = build_config("casa-monosdf", argv)
+        "--optimizers.fields.scheduler.max-steps", str(args.max_num_iterations)])
+    argv = trainer_argv(method, "cpu", data, out / "runs", "demo", "run", extra)
+    config = build_config(method, argv)
     config_path = config.get_base_dir() / "config.yml"
     t0 = time.time()
     finished = False
@@ -69,13 +113,13 @@ def run(args) -> int:
     if finished:
         print(f"reusing the finished run at {config_path} (pass --fresh to retrain)")
     else:
-        print(f"ns-train casa-monosdf {' '.join(argv)}", flush=True)
+        print(f"ns-train {method} {' '.join(argv)}", flush=True)
         from nerfstudio.scripts.train import main as ns_train_main
 
         ns_train_main(config)
     timings["train_s"] = round(time.time() - t0, 1)
 
-    _stage(f"3/4 extracting the mesh at {args.resolution}^3 (metric GT frame)")
+    _stage(f"4/5 extracting the mesh at {args.resolution}^3 (metric GT frame)")
     t0 = time.time()
     loaded = load_run(config_path, device="cpu")
     if not loaded.finished:
@@ -86,7 +130,7 @@ def run(args) -> int:
     mesh.export(mesh_path)
     timings["mesh_s"] = round(time.time() - t0, 1)
 
-    _stage("4/4 evaluating against the ground-truth mesh (casa eval, ScanNet protocol)")
+    _stage("5/5 evaluating against the ground-truth mesh (casa eval, ScanNet protocol)")
     from casa_plugin.cli import main as casa_main
 
     if len(mesh.faces) == 0:
@@ -98,29 +142,48 @@ def run(args) -> int:
     metrics_path = out / "metrics.json"
     if casa_main(["eval", "--mesh", str(mesh_path), "--gt", str(data / "gt_mesh.ply"), "--data", str(data),
                   "--protocol", "scannet", "--cull", "frustum-depth", "--regions", str(thresholds),
-                  "--error-map", str(out / "error_map"), "--name", "casa-monosdf (cpu recipe)",
+                  "--error-map", str(out / "error_map"), "--name", f"{method}: {args.row} (cpu recipe)",
+                  *(["--parts", str(data / "gt_mesh_parts.npz")] if (data / "gt_mesh_parts.npz").is_file() else []),
                   "--output", str(metrics_path)]) != 0:
         raise CasaError("casa eval failed")
     timings["eval_s"] = round(time.time() - t0, 1)
     evaluation = json.loads(metrics_path.read_text())
     m = evaluation["metrics"]
     regions = evaluation.get("regions", {})
+    parts = evaluation.get("parts") or {}
+    reference = _reference(args.preset, args.seed, loaded.max_num_iterations)
     report = {
-        "scene": str(data), "config": str(config_path), "mesh": str(mesh_path), "frame": "metric GT frame",
-        "step": loaded.step, "metrics_5cm": m, "regions": regions,
+        "scene": str(data), "row": args.row, "method": method, "flags": row["argv"], "config": str(config_path),
+        "mesh": str(mesh_path), "frame": "metric GT frame", "step": loaded.step, "metrics_5cm": m,
+        "regions": regions, "parts": parts, "baseline_reference": reference,
         "protocol": "casa eval --protocol scannet --cull frustum-depth (mesh vertices, 2 cm down-sampling, 5 cm)",
         "timings": timings, "machine": {"platform": platform.platform(), "processor": platform.processor()},
     }
     (out / "report.json").write_text(json.dumps(report, indent=2))
-    table = ("| Acc (m) | Comp (m) | Prec | Recall | F-score |\n|---|---|---|---|---|\n"
-             f"| {m['acc']:.4f} | {m['comp']:.4f} | {m['prec']:.3f} | {m['recall']:.3f} | {m['fscore']:.3f} |\n")
+    header = "| | Acc (m) | Comp (m) | Prec | Recall | F-score | F high-freq | thin recall |\n|---|---|---|---|---|---|---|---|\n"
+
+    def line(name: str, mm: Dict, rr: Dict, pp: Dict) -> str:
+        hf = (rr.get("high_frequency") or {}).get("fscore")
+        thin = (pp.get("thin") or {}).get("recall")
+        return (f"| {name} | {mm['acc']:.4f} | {mm['comp']:.4f} | {mm['prec']:.3f} | {mm['recall']:.3f} | "
+                f"{mm['fscore']:.3f} | {'n/a' if hf is None else f'{hf:.3f}'} | "
+                f"{'n/a' if thin is None else f'{thin:.3f}'} |\n")
+
+    table = header + line(f"this run: {args.row}", m, regions, parts)
+    if reference is not None:
+        table += line("Baseline (docs/results, same scene and budget)", reference["metrics"],
+                      reference.get("regions", {}), reference.get("parts", {}))
     region_lines = "".join(
         f"- {name}: F-score {r['fscore']:.3f} ({100 * r['area_fraction']:.0f}% of the GT area)\n"
         for name, r in regions.items() if r.get("fscore") is not None)
+    maps = "Error maps: this run `error_map/error_map.png`" + (
+        f", the Baseline's `{reference['error_map']}`" if reference and reference.get("error_map") else "") + "."
     (out / "report.md").write_text(
-        f"# casa demo\n\nScene `{data.name}`, casa-monosdf, cpu recipe, step {loaded.step}; mesh `{mesh_path.name}` "
-        f"(metric GT frame, {args.resolution}^3).\n\n{table}\nRegions (GT curvature partition):\n{region_lines}\n"
-        f"{report['protocol']}. Error maps in `error_map/`.\n\nTimings (s): {timings}\n")
+        f"# casa demo\n\nScene `{data.name}`, {method} = **{args.row}** (`{' '.join(row['argv'])}`), cpu recipe, "
+        f"step {loaded.step}; mesh `{mesh_path.name}` (metric GT frame, {args.resolution}^3).\n\n{table}\n"
+        f"Regions (GT curvature partition):\n{region_lines}\n{report['protocol']}. {maps}\n\n"
+        + ("" if reference else "No Baseline reference for this scene and budget in docs/results.\n\n")
+        + f"Timings (s): {timings}\n")
     print(table)
     print(region_lines)
     print(f"casa demo: all outputs in {out.resolve()} (report.md, report.json, mesh.ply, runs/)")
