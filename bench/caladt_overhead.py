@@ -3,8 +3,10 @@
     .venv/bin/python bench/caladt_overhead.py [--data DIR] [--iters 20] [--warmup 3] [--configs cpu,paper-128rays]
 
 Time: both methods are built in ONE process and stepped alternately (base, full, base, full,
-...) on the same batches (same seeds), so machine noise hits both alike; the ratio is of the
-medians of >= 20 iterations after warm-up. Memory: on CUDA, the peak allocated memory of each
+...) on the same batches (same seeds), so machine noise hits both alike; the time ratio is of the
+MEANS of >= 20 iterations after warm-up (a mean, so that the periodic refresh of the `lattice`
+mode is paid in full: run it over several refresh periods, e.g. --iters 300); medians are printed
+too. Memory: on CUDA, the peak allocated memory of each
 method's steps (reset between them); on CPU each method runs in its own subprocess and the
 growth of its peak RSS over its RSS after setup is compared. The last line is
 ``time_ratio=X memory_ratio=Y`` for the last configuration measured.
@@ -60,7 +62,12 @@ def interleaved(config_name: str, data: Path, iters: int, warmup: int, device: s
                 times[name].append(t)
     assert full.pipeline.model.field.gate == 1.0
     med = {k: statistics.median(v) for k, v in times.items()}
-    return {"config": config_name, "median_s": med, "time_ratio": med["full"] / med["base"], "peak_mb": peaks}
+    mean = {k: statistics.fmean(v) for k, v in times.items()}
+    lattice = full.pipeline.model.field.xi_lattice
+    return {"config": config_name, "median_s": med, "mean_s": mean, "time_ratio": mean["full"] / mean["base"],
+            "median_ratio": med["full"] / med["base"], "peak_mb": peaks,
+            "lattice_corners": len(lattice) if lattice is not None else None,
+            "lattice_exact_evaluations": lattice.exact_evaluations if lattice is not None else None}
 
 
 def memory_subprocess(method: str, config_name: str, data: Path, iters: int, device: str, xi_points: str) -> float:
@@ -81,6 +88,7 @@ def main() -> int:
     parser.add_argument("--configs", default="cpu,paper-128rays")
     parser.add_argument("--xi-points", default="per-sample,per-ray",
                         help="CALADT xi evaluation modes to measure; the last line reports the last one")
+    parser.add_argument("--memory-iters", type=int, default=8, help="CPU memory: steps per method (default 8)")
     parser.add_argument("--_memory", nargs=3, help=argparse.SUPPRESS)
     args = parser.parse_args()
     import torch
@@ -88,7 +96,7 @@ def main() -> int:
     device = args.device or ("cuda" if torch.cuda.is_available() else "cpu")
     if args._memory:
         method, name, xi_points = args._memory
-        print("RESULT " + json.dumps(memory_subprocess(method, name, args.data, 8, device, xi_points)))
+        print("RESULT " + json.dumps(memory_subprocess(method, name, args.data, args.memory_iters, device, xi_points)))
         return 0
     if args.iters < 20:
         parser.error("--iters must be >= 20")
@@ -104,17 +112,21 @@ def main() -> int:
                 mem = {}
                 for key, method in (("base", "casa-monosdf"), ("full", "casa-sdf")):
                     out = subprocess.run([sys.executable, __file__, "--_memory", method, name, xi_points,
-                                          "--data", str(data), "--device", device], capture_output=True, text=True)
+                                          "--data", str(data), "--device", device, "--memory-iters",
+                                          str(args.memory_iters)], capture_output=True, text=True)
                     lines = [l for l in out.stdout.splitlines() if l.startswith("RESULT ")]
                     if out.returncode != 0 or not lines:
                         print(out.stderr[-2000:])
                         return 1
                     mem[key] = json.loads(lines[-1][7:])
             mem_ratio = mem["full"] / max(mem["base"], 1e-9)
-            print(f"{name:14s} xi {xi_points:10s} base {res['median_s']['base']:.3f} s/it  full "
-                  f"{res['median_s']['full']:.3f} s/it  time x{res['time_ratio']:.3f}  peak mem base {mem['base']:.0f} MB "
+            print(f"{name:14s} xi {xi_points:10s} base {res['mean_s']['base']:.3f} s/it  full "
+                  f"{res['mean_s']['full']:.3f} s/it (means; medians x{res['median_ratio']:.3f})  time "
+                  f"x{res['time_ratio']:.3f}  peak mem base {mem['base']:.0f} MB "
                   f"full {mem['full']:.0f} MB x{mem_ratio:.3f}  ({args.iters} interleaved iterations after "
-                  f"{args.warmup} warm-up)", flush=True)
+                  f"{args.warmup} warm-up)" + (f", lattice {res['lattice_corners']} corners now, "
+                                               f"{res['lattice_exact_evaluations']} computed in all"
+                                               if res["lattice_corners"] is not None else ""), flush=True)
             line = f"time_ratio={res['time_ratio']:.3f} memory_ratio={mem_ratio:.3f}"
     print(line)
     return 0

@@ -9,6 +9,7 @@ import pytest
 import torch
 
 from casa_plugin.core.caladt import (
+    XiLattice,
     caladt_modulation,
     curvature_proxy,
     progress_gate,
@@ -198,3 +199,61 @@ def test_per_ray_xi_uses_the_sample_closest_to_the_surface():
     assert xi_r[:2].tolist() == pytest.approx([expected, expected], rel=0.02)  # shared by the near samples
     assert xi_r[2] == 0 and (xi_r[3:] == 0).all()  # |f| = 0.06 > band; ray 2 has no near sample
     assert float(xi_s[1]) == pytest.approx(float(xi_r[1]), rel=1e-6)  # at the closest sample both modes agree
+
+
+# ----------------------------------------------------------------------------- the xi lattice
+
+
+def test_lattice_is_exact_on_a_linear_field_and_caches_its_corners():
+    lattice = XiLattice(-1.0, 1.0, resolution=2, refresh_every=10)
+    calls = []
+
+    def xi(p):
+        calls.append(len(p))
+        return 0.25 + 0.1 * p[:, 0] - 0.05 * p[:, 1] + 0.2 * p[:, 2]  # trilinear interpolation reproduces it
+
+    pts = torch.tensor([[0.5, 0.0, 0.0], [0.25, 0.3, -0.2], [-0.9, 0.99, 0.1]])
+    assert torch.allclose(lattice.lookup(pts, xi), xi(pts), atol=1e-6)
+    first = sum(calls[:-1])
+    assert first == lattice.exact_evaluations == len(lattice) <= 27
+    calls.clear()
+    lattice.lookup(pts[:2], xi)  # every corner is cached: no exact evaluation
+    assert calls == []
+    lattice.begin_step(5)  # same refresh period (0..9)
+    lattice.lookup(pts[:1], xi)
+    assert calls == []
+    lattice.begin_step(10)  # a new period: the lattice was cleared
+    assert len(lattice) == 0
+    lattice.lookup(pts[:1], xi)
+    assert calls == [8]
+
+
+@pytest.mark.parametrize("shape, r, delta", [("sphere", 2.0, 0.01), ("sphere", 0.3, 0.01), ("cylinder", 0.5, 0.01),
+                                             ("cylinder", 0.05, 0.005)])
+def test_lattice_matches_the_exact_xi_on_analytic_sdfs(shape, r, delta):
+    """Near-surface samples of a sphere / vertical cylinder (|f| < band): lattice xi within 2 % (median) and
+    5 % (95th percentile) of the exact per-sample xi, at 128 cells over [-1, 1] (h = 0.0156)."""
+    if shape == "sphere":
+        sdf_fn, normal_fn = sphere([0.0, 0.0, 0.0] if r < 1 else [0.0, 0.0, -2.5], r)
+    else:
+        sdf_fn, normal_fn = z_cylinder(r)
+    gen = torch.Generator().manual_seed(3)
+    dirs = torch.nn.functional.normalize(torch.randn(4000, 3, generator=gen), dim=-1)
+    if shape == "cylinder":
+        dirs[:, 2] = 0
+        dirs = torch.nn.functional.normalize(dirs, dim=-1)
+    offset = (torch.rand(4000, generator=gen) - 0.5) * 0.04  # |f| < 0.02 = the band
+    centre = torch.tensor([0.0, 0.0, -2.5]) if (shape == "sphere" and r >= 1) else torch.zeros(3)
+    pts = centre + dirs * (r + offset)[:, None]
+    if shape == "cylinder":
+        pts[:, 2] = (torch.rand(4000, generator=gen) - 0.5) * 1.6
+    keep = pts.abs().max(dim=1).values < 0.98
+    pts = pts[keep]
+    sdf = sdf_fn(pts)
+    kwargs = dict(band=0.02, delta=delta, radius=1.0, gate=1.0, lambda_h=1.0, alpha_h=2.0, signal="curvature")
+    _, xi_exact = caladt_modulation(pts, sdf, normal_fn(pts), normal_fn, **kwargs)
+    lattice = XiLattice(-1.0, 1.0, resolution=128, refresh_every=100)
+    _, xi_lat = caladt_modulation(pts, sdf, normal_fn(pts), normal_fn, lattice=lattice, **kwargs)
+    rel = ((xi_lat - xi_exact).abs() / xi_exact.clamp_min(1e-6))
+    assert float(rel.median()) < 0.02 and float(rel.quantile(0.95)) < 0.05, (float(rel.median()), float(rel.max()))
+    assert len(lattice) < 8 * len(pts)  # corners are shared by the samples

@@ -6,7 +6,9 @@ Pure functions on tensors (no nerfstudio):
 * :func:`tangent_basis`       the orthonormal tangent vectors t_1, t_2 of a normal n;
 * :func:`curvature_proxy`     |H_est(x)| = 1/(2 delta) sum_i || n(x) - n(x + delta t_i) ||;
 * :func:`xi_from_curvature`   xi(x) = tanh(|H_est(x)| R);
-* :func:`sharpness_modulation` Psi_H = 1 + g(tau) lambda_H xi^alpha_H   (Eq. adaptive_s: s = s_base Psi_H).
+* :func:`sharpness_modulation` Psi_H = 1 + g(tau) lambda_H xi^alpha_H   (Eq. adaptive_s: s = s_base Psi_H);
+* :class:`XiLattice`          a lazily filled sparse lattice of exact xi values, looked up trilinearly
+                              (the amortised evaluation of the per-sample xi(x)).
 """
 
 from __future__ import annotations
@@ -75,6 +77,91 @@ def curvature_proxy(points: Tensor, normals: Tensor, normal_fn: Callable[[Tensor
     return ((normals - n1).norm(dim=-1) + (normals - n2).norm(dim=-1)) / (2.0 * delta)
 
 
+#: the 8 corners of a lattice cell, (dx, dy, dz) in {0, 1}^3, in the order of the trilinear weights below
+_CORNERS = torch.tensor([[i, j, k] for i in (0, 1) for j in (0, 1) for k in (0, 1)], dtype=torch.long)
+
+
+class XiLattice:
+    """xi(x) from a sparse lattice of exact values, filled lazily, looked up trilinearly.
+
+    The lattice spans ``[lo, hi]^3`` with ``resolution`` cells per axis (spacing h = (hi - lo) / resolution).
+    A lookup at points x finds the 8 corners of each point's cell; corners not yet in the lattice are
+    computed EXACTLY (``xi_exact`` at the corner positions: the paper's |H_est| and tanh) and kept;
+    xi(x) = sum_c w_c(x) xi_c with the trilinear weights w_c. Only corners that near-surface samples
+    touch are ever stored (sorted int64 keys + values: sparse). The values are refreshed by clearing
+    the lattice every ``refresh_every`` steps (:meth:`begin_step`): xi is a stop-gradient quantity that
+    changes slowly, so an exact value is reused by every sample near that corner until the next refresh.
+
+    Nothing here is persistent: after a checkpoint load the lattice starts empty and is recomputed
+    from the loaded field, which is what a refresh does anyway.
+
+    Example: resolution 2 on [-1, 1]^3 has corners at -1, 0, 1 per axis; a point at (0.5, 0, 0) is half-way
+    between the corners (0, 0, 0) and (1, 0, 0), so xi(x) = (xi_(0,0,0) + xi_(1,0,0)) / 2.
+    """
+
+    def __init__(self, lo: float, hi: float, resolution: int, refresh_every: int) -> None:
+        if not hi > lo:
+            raise ValueError(f"the lattice needs hi > lo, got [{lo}, {hi}]")
+        if resolution < 1 or refresh_every < 1:
+            raise ValueError(f"resolution and refresh_every must be >= 1, got {resolution}, {refresh_every}")
+        self.lo, self.hi, self.resolution, self.refresh_every = float(lo), float(hi), int(resolution), int(refresh_every)
+        self.spacing = (self.hi - self.lo) / self.resolution
+        self.clear()
+        self.epoch: Optional[int] = None
+        self.exact_evaluations = 0  # corners computed exactly since construction (diagnostics, benchmarks)
+
+    def clear(self) -> None:
+        self.keys = torch.zeros(0, dtype=torch.long)
+        self.values = torch.zeros(0)
+
+    def __len__(self) -> int:
+        return int(self.keys.numel())
+
+    def begin_step(self, step: int) -> None:
+        """Clear the lattice when ``step`` enters a new refresh period (every ``refresh_every`` steps)."""
+        epoch = int(step) // self.refresh_every
+        if self.epoch is not None and epoch != self.epoch:
+            self.clear()
+        self.epoch = epoch
+
+    def corner_positions(self, keys: Tensor) -> Tensor:
+        """(K,) linear corner ids -> (K, 3) positions."""
+        n = self.resolution + 1
+        idx = torch.stack([keys // (n * n), (keys // n) % n, keys % n], dim=-1)
+        return self.lo + idx.to(torch.float32) * self.spacing
+
+    def lookup(self, points: Tensor, xi_exact: Callable[[Tensor], Tensor]) -> Tensor:
+        """xi at ``points`` (M,3) -> (M,); ``xi_exact`` maps (K,3) corner positions to their exact (K,) xi."""
+        if points.shape[0] == 0:
+            return points.new_zeros(0)
+        device = points.device
+        if self.keys.device != device:
+            self.keys, self.values = self.keys.to(device), self.values.to(device)
+        n = self.resolution + 1
+        g = ((points - self.lo) / self.spacing).clamp(0.0, self.resolution * (1.0 - 1e-6))
+        base = g.floor()
+        frac = g - base
+        corners = base.long()[:, None, :] + _CORNERS.to(device)[None]  # (M, 8, 3)
+        ids = (corners[..., 0] * n + corners[..., 1]) * n + corners[..., 2]  # (M, 8)
+        uniq, inverse = torch.unique(ids, return_inverse=True)
+        pos = torch.searchsorted(self.keys, uniq).clamp(max=max(len(self) - 1, 0))
+        found = self.keys[pos] == uniq if len(self) else torch.zeros_like(uniq, dtype=torch.bool)
+        vals = torch.zeros(uniq.shape, dtype=points.dtype, device=device)
+        if bool(found.any()):
+            vals[found] = self.values[pos[found]].to(points.dtype)
+        missing = uniq[~found]
+        if missing.numel():
+            new = xi_exact(self.corner_positions(missing).to(points.dtype)).reshape(-1).to(points.dtype)
+            vals[~found] = new
+            self.exact_evaluations += int(missing.numel())
+            keys = torch.cat([self.keys, missing])
+            order = torch.argsort(keys)
+            self.keys, self.values = keys[order], torch.cat([self.values.to(new.dtype), new])[order]
+        v = vals[inverse]  # (M, 8)
+        w = torch.where(_CORNERS.to(device)[None].bool(), frac[:, None, :], 1.0 - frac[:, None, :]).prod(dim=-1)
+        return (w * v).sum(dim=-1)
+
+
 def xi_from_curvature(h_est: Tensor, radius: float) -> Tensor:
     """xi(x) = tanh(|H_est(x)| R) in [0, 1) (R: radius of the scene's bounding sphere)."""
     return torch.tanh(h_est * radius)
@@ -104,6 +191,7 @@ def caladt_modulation(
     xi_signal: Tensor = None,
     per_ray: Optional[Tuple[int, int]] = None,
     xi_constant: float = 0.0,
+    lattice: Optional[XiLattice] = None,
 ) -> Tuple[Tensor, Tensor]:
     """Psi_H and xi for a batch of samples, evaluated only near the surface.
 
@@ -149,6 +237,12 @@ def caladt_modulation(
             xi_ray = torch.zeros(rays, dtype=sdf.dtype, device=sdf.device)
             xi_ray[has_near] = xi_from_curvature(curvature_proxy(points[flat], normals[flat], normal_fn, delta), radius)
             xi = torch.where(near, xi_ray[:, None].expand(rays, samples).reshape(-1), xi)
+    elif signal == "curvature" and lattice is not None:
+        if bool(near.any()):
+            def exact(p: Tensor) -> Tensor:
+                return xi_from_curvature(curvature_proxy(p, normal_fn(p), normal_fn, delta), radius)
+
+            xi[near] = lattice.lookup(points[near], exact)
     elif signal == "curvature":
         if bool(near.any()):
             h_est = curvature_proxy(points[near], normals[near], normal_fn, delta)

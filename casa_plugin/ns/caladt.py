@@ -16,14 +16,14 @@ No parameter or buffer is added: checkpoints load strictly between casa-monosdf 
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from typing import Literal, Optional, Type
+from typing import Literal, Optional, Tuple, Type
 
 import torch
 from torch import Tensor
 
 from nerfstudio.cameras.rays import RaySamples
 
-from casa_plugin.core.caladt import caladt_modulation, progress_gate
+from casa_plugin.core.caladt import XiLattice, caladt_modulation, progress_gate
 from casa_plugin.core.neus import neus_alpha
 from casa_plugin.ns.field import CasaSDFField, CasaSDFFieldConfig
 
@@ -55,9 +55,15 @@ class CaladtConfig:
     """xi is evaluated only where |f(x)| < band_m metres (converted with the dataset's recorded scale); 0 elsewhere."""
     delta_rel: float = 0.01
     """Finite-difference step delta = delta_rel * R (paper: 0.01 R)."""
-    xi_points: Literal["per-sample", "per-ray"] = "per-sample"
-    """Where |H_est| is evaluated: at every near-surface sample (the paper), or once per ray at its sample
-    closest to the surface, shared by the ray's near-surface samples (cheaper; see bench/caladt_overhead.py)."""
+    xi_points: Literal["per-sample", "lattice", "per-ray"] = "per-sample"
+    """Where |H_est| is evaluated: 'per-sample' = at every near-surface sample (the paper, exact); 'lattice' = exactly
+    at the corners of a sparse lattice over the scene box that near-surface samples touch, reused for
+    lattice-refresh steps and interpolated trilinearly (spatially resolved, amortised); 'per-ray' = once per ray at
+    its sample closest to the surface, shared by the ray's near-surface samples. See bench/caladt_overhead.py."""
+    lattice_resolution: int = 128
+    """'lattice': cells per axis of the xi lattice over the scene box."""
+    lattice_refresh: int = 100
+    """'lattice': the lattice is cleared (its corners recomputed on demand) every this many training steps."""
     radius: Optional[float] = None
     """R, radius of the scene's bounding sphere in the field frame; None = the dataset's scene_box radius
     (meta_data.json scene_box.radius), else the half-diagonal of the scene box."""
@@ -84,13 +90,22 @@ class CaladtSDFField(CasaSDFField):
         self.progress = 0.0
         self._per_sample_sharpness: Optional[Tensor] = None
         self._warned_no_u_sem = False
+        self.xi_lattice: Optional[XiLattice] = None
         self.reset_xi_statistics()
 
-    def configure_caladt(self, config: CaladtConfig, radius: float, band: float) -> None:
-        """Set the CALADT knobs; ``radius`` R and ``band`` are in field units."""
+    def configure_caladt(self, config: CaladtConfig, radius: float, band: float,
+                         bounds: Tuple[float, float] = (-1.0, 1.0)) -> None:
+        """Set the CALADT knobs; ``radius`` R, ``band`` and the lattice ``bounds`` (lo, hi) are in field units."""
         self.caladt = config
         self.caladt_radius = float(radius)
         self.caladt_band = float(band)
+        self.xi_lattice = XiLattice(bounds[0], bounds[1], config.lattice_resolution, config.lattice_refresh) \
+            if config.xi_points == "lattice" else None
+
+    def set_step(self, step: int) -> None:
+        """The training step (the xi lattice's refresh period follows it)."""
+        if self.xi_lattice is not None:
+            self.xi_lattice.begin_step(step)
 
     def set_progress(self, tau: float) -> None:
         """Training progress tau = step / max steps, clipped to [0, 1]."""
@@ -164,7 +179,7 @@ class CaladtSDFField(CasaSDFField):
                 band=self.caladt_band, delta=cfg.delta_rel * self.caladt_radius, radius=self.caladt_radius,
                 gate=self.gate, lambda_h=cfg.lambda_h, alpha_h=cfg.alpha_h, signal=cfg.signal, xi_signal=xi_signal,
                 per_ray=tuple(sdf.shape[:2]) if cfg.xi_points == "per-ray" and sdf.dim() == 3 else None,
-                xi_constant=cfg.xi_constant,
+                xi_constant=cfg.xi_constant, lattice=self.xi_lattice,
             )
             if self.training:
                 self._accumulate_xi(sdf.detach(), xi)

@@ -98,7 +98,8 @@ class CasaSDFModel(CasaMonoSDFModel):
         aabb = self.scene_box.aabb.detach().cpu().numpy()
         radius = self.config.caladt.radius or scene_radius(metadata, aabb)
         band = self.config.caladt.band_m * field_units_per_metre(metadata)
-        self.field.configure_caladt(self.config.caladt, radius=radius, band=band)
+        bounds = (float(aabb.min()), float(aabb.max()))  # the xi lattice covers the scene box (a cube around it)
+        self.field.configure_caladt(self.config.caladt, radius=radius, band=band, bounds=bounds)
         self.total_steps: Optional[int] = None
         lam = self.config.saua.lambda_base
         #: lambda_base in use: the configured number, or (for 'matched') resolved by setup_prior_mass
@@ -114,6 +115,7 @@ class CasaSDFModel(CasaMonoSDFModel):
         """Called by nerfstudio on checkpoint load and here before every training iteration."""
         if self.total_steps is not None:
             self.field.set_progress(step / self.total_steps)
+        self.field.set_step(step)
 
     def get_training_callbacks(self, training_callback_attributes: TrainingCallbackAttributes) -> List[TrainingCallback]:
         callbacks = super().get_training_callbacks(training_callback_attributes)
