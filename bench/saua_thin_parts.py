@@ -82,7 +82,7 @@ def main() -> int:
     h, w = u_total.shape[1:]
     panels = [("RGB", np.clip(load_rgb(rgbs[k], (h, w)), 0, 1), None), ("thin parts (GT)", thin[k], "gray"),
               ("wrong prior (simulated)", wrong[k], "gray"), ("U_total", u_total[k], "magma"),
-              (f"time-avg w, matched (lambda_base {lam:.2f})", lam * w_avg[k], "viridis")]
+              (f"time-avg w, matched\n(lambda_base {lam:.2f})", lam * w_avg[k], "viridis")]
     fig, axes = plt.subplots(1, len(panels), figsize=(4 * len(panels), 3.6 * h / w + 0.8))
     for ax, (title, img, cmap) in zip(axes, panels):
         im = ax.imshow(img, cmap=cmap, vmin=0, vmax=None if cmap == "viridis" else 1)
