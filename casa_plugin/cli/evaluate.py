@@ -70,7 +70,7 @@ def add_parser(subparsers) -> None:
     p.set_defaults(func=run)
 
 
-def _load_mesh(path: Path, role: str):
+def load_mesh(path: Path, role: str):
     import numpy as np
     import trimesh
 
@@ -128,8 +128,8 @@ def run(args) -> int:
     check_parameters(args)
     timings = {}
     t0 = time.time()
-    pred_v, pred_f = _load_mesh(args.mesh, "predicted")
-    gt_v, gt_f = _load_mesh(args.gt, "GT")
+    pred_v, pred_f = load_mesh(args.mesh, "predicted")
+    gt_v, gt_f = load_mesh(args.gt, "GT")
     if args.protocol == "replica" and (len(pred_f) == 0 or len(gt_f) == 0):
         raise CasaError("the replica protocol samples surfaces: both meshes need faces")
     if (args.regions or args.error_map or args.parts) and len(gt_f) == 0:

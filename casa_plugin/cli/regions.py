@@ -38,7 +38,7 @@ def run(args) -> int:
     import numpy as np
 
     from casa_plugin.cli import CasaError
-    from casa_plugin.cli.evaluate import _load_mesh
+    from casa_plugin.cli.evaluate import load_mesh
     from casa_plugin.core import regions as reg
 
     if getattr(args, "regions_command", None) != "fit":
@@ -46,7 +46,7 @@ def run(args) -> int:
     start = time.time()
     scores, areas, scenes = [], [], []
     for path in args.gt:
-        v, f = _load_mesh(path, "GT")
+        v, f = load_mesh(path, "GT")
         if len(f) == 0:
             raise CasaError(f"GT mesh {path} has no faces")
         s, a = reg.triangle_scores(v, f)
