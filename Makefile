@@ -1,5 +1,5 @@
 # The two commands of the README:
-#   make demo   -- the main job: synthetic room -> train casa-monosdf (cpu recipe) -> mesh -> report
+#   make demo   -- the main job: synthetic room -> SAUA caches -> train casa-sdf (cpu recipe) -> mesh -> report
 #   make test   -- the test suite
 # Both create or reuse a git-ignored .venv/ and install only what is missing.
 

@@ -21,8 +21,12 @@ from pathlib import Path
 from typing import Dict, Optional
 
 
-#: the components-table row the demo trains (its flags live in configs/ablation/components.toml)
-DEMO_ROW = "Full (matched, ours)"
+#: the components-table row the demo trains (its flags live in configs/ablation/components.toml): the
+#: best-scoring CASA row of our study on `room` (docs/results/README.md)
+DEMO_ROW = "+CALADT"
+#: added to a CALADT row so that the demo stays within 15 minutes on 2 CPU cores: xi from the sparse
+#: lattice (exact at its corners, amortised; +7 % time) instead of at every sample (+25 %)
+DEMO_CALADT_FLAGS = ["--pipeline.model.caladt.xi-points", "lattice"]
 
 
 def add_parser(subparsers) -> None:
@@ -97,7 +101,9 @@ def run(args) -> int:
         _stage("2/5 SAUA caches: reusing them")
 
     _stage(f"3/5 training {method} ({args.row}) with the cpu recipe")
-    extra = list(row["argv"]) + ([] if args.max_num_iterations is None else [
+    caladt_on = row["flags"].get("pipeline.model.caladt.lambda-h", 1.0) != 0.0 and \
+        row["flags"].get("pipeline.model.caladt.signal", "curvature") == "curvature"
+    extra = list(row["argv"]) + (DEMO_CALADT_FLAGS if caladt_on else []) + ([] if args.max_num_iterations is None else [
         "--max-num-iterations", str(args.max_num_iterations),
         "--optimizers.fields.scheduler.max-steps", str(args.max_num_iterations)])
     argv = trainer_argv(method, "cpu", data, out / "runs", "demo", "run", extra)
@@ -153,7 +159,7 @@ def run(args) -> int:
     parts = evaluation.get("parts") or {}
     reference = _reference(args.preset, args.seed, loaded.max_num_iterations)
     report = {
-        "scene": str(data), "row": args.row, "method": method, "flags": row["argv"], "config": str(config_path),
+        "scene": str(data), "row": args.row, "method": method, "flags": extra, "config": str(config_path),
         "mesh": str(mesh_path), "frame": "metric GT frame", "step": loaded.step, "metrics_5cm": m,
         "regions": regions, "parts": parts, "baseline_reference": reference,
         "protocol": "casa eval --protocol scannet --cull frustum-depth (mesh vertices, 2 cm down-sampling, 5 cm)",
@@ -179,7 +185,7 @@ def run(args) -> int:
     maps = "Error maps: this run `error_map/error_map.png`" + (
         f", the Baseline's `{reference['error_map']}`" if reference and reference.get("error_map") else "") + "."
     (out / "report.md").write_text(
-        f"# casa demo\n\nScene `{data.name}`, {method} = **{args.row}** (`{' '.join(row['argv'])}`), cpu recipe, "
+        f"# casa demo\n\nScene `{data.name}`, {method} = **{args.row}** (`{' '.join(extra)}`), cpu recipe, "
         f"step {loaded.step}; mesh `{mesh_path.name}` (metric GT frame, {args.resolution}^3).\n\n{table}\n"
         f"Regions (GT curvature partition):\n{region_lines}\n{report['protocol']}. {maps}\n\n"
         + ("" if reference else "No Baseline reference for this scene and budget in docs/results.\n\n")

@@ -60,10 +60,12 @@ class CaladtConfig:
     at the corners of a sparse lattice over the scene box that near-surface samples touch, reused for
     lattice-refresh steps and interpolated trilinearly (spatially resolved, amortised); 'per-ray' = once per ray at
     its sample closest to the surface, shared by the ray's near-surface samples. See bench/caladt_overhead.py."""
-    lattice_resolution: int = 128
-    """'lattice': cells per axis of the xi lattice over the scene box."""
-    lattice_refresh: int = 100
-    """'lattice': the lattice is cleared (its corners recomputed on demand) every this many training steps."""
+    lattice_resolution: int = 64
+    """'lattice': cells per axis of the xi lattice over the scene box (64: 3.1 cm cells in the normalised
+    frame; measured in bench/caladt_overhead.py against 128)."""
+    lattice_refresh: int = 500
+    """'lattice': the lattice is cleared (its corners recomputed on demand) every this many training steps
+    (measured: 100 steps recompute nearly every corner, so there is little to amortise)."""
     radius: Optional[float] = None
     """R, radius of the scene's bounding sphere in the field frame; None = the dataset's scene_box radius
     (meta_data.json scene_box.radius), else the half-diagonal of the scene box."""
