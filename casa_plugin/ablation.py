@@ -246,7 +246,7 @@ def write_table(table: Dict, statuses: Dict[str, List[Dict]], out: Path, header:
         failed = [r for r in runs if r.get("state") != "finished"]
         cells = [_mean_spread([r["metrics"][c] for r in done]) for c in columns]
         cells += [_mean_spread([r["regions"].get(k) for r in done]) for k in REGIONS]
-        cells += [_mean_spread([_thin(r, "recall") for r in done]), _mean_spread([_thin(r, "precision") for r in done])]
+        cells += [_mean_spread([_thin(r, "recall") for r in done]), _mean_spread([_thin(r, "prec") for r in done])]
         cells += [_mean_spread([_mass(r, "prior_mass") for r in done], digits=4),
                   _mean_spread([_mass(r, "relative_to_baseline") for r in done]),
                   _mean_spread([_mass(r, "lambda_base") if _mass(r, "lambda_base_mode") != "unused" else None
@@ -258,7 +258,7 @@ def write_table(table: Dict, statuses: Dict[str, List[Dict]], out: Path, header:
             rec = {"table": table["table"], "row": row["name"], "seed": r["seed"], "state": r.get("state")}
             rec.update({c: (r.get("metrics") or {}).get(c) for c in ("acc", "comp", "prec", "recall", "fscore")})
             rec.update({f"fscore_{k}": (r.get("regions") or {}).get(k) for k in REGIONS})
-            rec.update(thin_recall=_thin(r, "recall"), thin_precision=_thin(r, "precision"),
+            rec.update(thin_recall=_thin(r, "recall"), thin_precision=_thin(r, "prec"),
                        prior_mass=_mass(r, "prior_mass"), prior_mass_relative=_mass(r, "relative_to_baseline"),
                        lambda_base=_mass(r, "lambda_base"), xi_mean=(r.get("caladt_xi") or {}).get("xi_mean"))
             rows_csv.append(rec)

@@ -142,3 +142,22 @@ def test_ablate_all_on_tiny(tiny_dataset, tmp_path):
     before = {p: (p.parent / "log.txt").stat().st_mtime for p in finished}
     assert casa_main(argv) == 0
     assert all((p.parent / "log.txt").stat().st_mtime == before[p] for p in finished)
+
+
+def test_table_shows_prior_mass_and_thin_part_scores(tmp_path):
+    from casa_plugin.ablation import write_table
+
+    table = load_table("components")
+    done = {"state": "finished", "seed": 0, "commands": ["casa train ..."],
+            "metrics": {"acc": 0.03, "comp": 0.06, "prec": 0.9, "recall": 0.8, "fscore": 0.85},
+            "regions": {"planar": 0.86, "high_frequency": 0.61},
+            "parts": {"thin": {"recall": 0.529, "prec": 0.505}, "other": {"recall": 0.8, "prec": 0.9}},
+            "prior_mass": {"prior_mass": 0.0130, "relative_to_baseline": 0.021, "lambda_base": 0.1,
+                           "lambda_base_mode": "set"}}
+    statuses = {row["name"]: [] for row in table["rows"]}
+    statuses["+SAUA"] = [done, dict(done, seed=1, metrics=dict(done["metrics"], fscore=0.75))]
+    md = write_table(table, statuses, tmp_path, "header").read_text()
+    line = next(l for l in md.splitlines() if l.startswith("| +SAUA |"))
+    assert "0.800 ± 0.071" in line  # F over the two seeds
+    assert "| 0.529 ± 0.000 | 0.505 ± 0.000 | 0.0130 ± 0.0000 | 0.021 ± 0.000 | 0.1000 ± 0.0000 | 2/2 |" in line
+    assert "| Baseline |" in md and "0/0" in md  # rows not run yet are listed, empty
