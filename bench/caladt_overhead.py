@@ -44,11 +44,14 @@ def build(method: str, config_name: str, data: Path, device: str, extra=()):
     return harness
 
 
+LATTICE_FLAGS: list = []  # --lattice-resolution / --lattice-refresh, forwarded to casa-sdf
+
+
 def interleaved(config_name: str, data: Path, iters: int, warmup: int, device: str, xi_points: str) -> dict:
     import torch
 
     base = build("casa-monosdf", config_name, data, device)
-    full = build("casa-sdf", config_name, data, device, ["--pipeline.model.caladt.xi-points", xi_points])
+    full = build("casa-sdf", config_name, data, device, ["--pipeline.model.caladt.xi-points", xi_points] + LATTICE_FLAGS)
     times = {"base": [], "full": []}
     peaks = {"base": 0.0, "full": 0.0}
     for step in range(1, warmup + iters + 1):
@@ -71,12 +74,21 @@ def interleaved(config_name: str, data: Path, iters: int, warmup: int, device: s
 
 
 def memory_subprocess(method: str, config_name: str, data: Path, iters: int, device: str, xi_points: str) -> float:
-    extra = ["--pipeline.model.caladt.xi-points", xi_points] if method == "casa-sdf" else []
+    extra = ["--pipeline.model.caladt.xi-points", xi_points] + LATTICE_FLAGS if method == "casa-sdf" else []
     harness = build(method, config_name, data, device, extra)
     rss0 = rss_mb()
     for step in range(1, iters + 1):
         harness.step(step)
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024 - rss0
+
+
+def _lattice_argv(args) -> list:
+    out = []
+    if args.lattice_resolution is not None:
+        out += ["--lattice-resolution", str(args.lattice_resolution)]
+    if args.lattice_refresh is not None:
+        out += ["--lattice-refresh", str(args.lattice_refresh)]
+    return out
 
 
 def main() -> int:
@@ -89,9 +101,15 @@ def main() -> int:
     parser.add_argument("--xi-points", default="per-sample,per-ray",
                         help="CALADT xi evaluation modes to measure; the last line reports the last one")
     parser.add_argument("--memory-iters", type=int, default=8, help="CPU memory: steps per method (default 8)")
+    parser.add_argument("--lattice-resolution", type=int, default=None, help="xi lattice cells per axis")
+    parser.add_argument("--lattice-refresh", type=int, default=None, help="xi lattice refresh period (steps)")
     parser.add_argument("--_memory", nargs=3, help=argparse.SUPPRESS)
     args = parser.parse_args()
     import torch
+
+    for flag, value in (("lattice-resolution", args.lattice_resolution), ("lattice-refresh", args.lattice_refresh)):
+        if value is not None:
+            LATTICE_FLAGS.extend([f"--pipeline.model.caladt.{flag}", str(value)])
 
     device = args.device or ("cuda" if torch.cuda.is_available() else "cpu")
     if args._memory:
@@ -113,7 +131,8 @@ def main() -> int:
                 for key, method in (("base", "casa-monosdf"), ("full", "casa-sdf")):
                     out = subprocess.run([sys.executable, __file__, "--_memory", method, name, xi_points,
                                           "--data", str(data), "--device", device, "--memory-iters",
-                                          str(args.memory_iters)], capture_output=True, text=True)
+                                          str(args.memory_iters)] + _lattice_argv(args),
+                                         capture_output=True, text=True)
                     lines = [l for l in out.stdout.splitlines() if l.startswith("RESULT ")]
                     if out.returncode != 0 or not lines:
                         print(out.stderr[-2000:])

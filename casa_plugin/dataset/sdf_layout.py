@@ -41,14 +41,15 @@ class ConversionError(ValueError):
 Log = Callable[[str], None]
 
 
-def jsonable(obj):
-    """``obj`` with numpy arrays, scalars and paths turned into JSON types (what ``write_meta`` writes)."""
+def jsonable(obj, number: Callable[[float], float] = float):
+    """``obj`` with numpy arrays, scalars and paths turned into JSON types (what ``write_meta`` writes);
+    finite floats pass through ``number`` (e.g. a rounding for stable bytes), non-finite ones are refused."""
     if isinstance(obj, dict):
-        return {str(k): jsonable(v) for k, v in obj.items()}
+        return {str(k): jsonable(v, number) for k, v in obj.items()}
     if isinstance(obj, (list, tuple)):
-        return [jsonable(v) for v in obj]
+        return [jsonable(v, number) for v in obj]
     if isinstance(obj, np.ndarray):
-        return jsonable(obj.tolist())
+        return jsonable(obj.tolist(), number)
     if isinstance(obj, (bool, np.bool_)):
         return bool(obj)
     if isinstance(obj, (int, np.integer)):
@@ -56,7 +57,7 @@ def jsonable(obj):
     if isinstance(obj, (float, np.floating)):
         if not math.isfinite(float(obj)):
             raise ConversionError(f"non-finite value {obj} in meta data")
-        return float(obj)
+        return number(float(obj))
     if isinstance(obj, Path):
         return str(obj)
     return obj

@@ -41,6 +41,8 @@ import numpy as np
 from . import priors as priors_mod
 from .cameras import HFOV_DEG, Camera, sample_cameras
 from .render import ValueNoise, render_geometry, render_view
+from casa_plugin.dataset.sdf_layout import jsonable
+
 from .scene import PRESET_LAYOUTS, gt_mesh_with_parts
 
 GENERATOR_VERSION = "casa-synth 1.0"
@@ -113,27 +115,9 @@ def round12(x: float) -> float:
     return float(f"{float(x):.12g}") + 0.0
 
 
-def _jsonable(obj):
-    if isinstance(obj, dict):
-        return {str(k): _jsonable(v) for k, v in obj.items()}
-    if isinstance(obj, (list, tuple)):
-        return [_jsonable(v) for v in obj]
-    if isinstance(obj, np.ndarray):
-        return _jsonable(obj.tolist())
-    if isinstance(obj, (bool, np.bool_)):
-        return bool(obj)
-    if isinstance(obj, (int, np.integer)):
-        return int(obj)
-    if isinstance(obj, (float, np.floating)):
-        if not math.isfinite(float(obj)):
-            raise ValueError(f"non-finite float {obj} in meta data")
-        return round12(obj)
-    return obj
-
-
 def write_json(path: Path, obj) -> None:
     """Sorted keys, 2-space indent, 12-significant-digit floats, trailing newline."""
-    path.write_text(json.dumps(_jsonable(obj), sort_keys=True, indent=2) + "\n")
+    path.write_text(json.dumps(jsonable(obj, number=round12), sort_keys=True, indent=2) + "\n")
 
 
 def _round_matrix(m: np.ndarray) -> np.ndarray:
