@@ -259,10 +259,22 @@ def test_angmf_signal_renders_eval_images_after_the_gate_opens(tiny_with_caches,
     assert json.loads(out.with_suffix(".json").read_text())["num_vertices"] > 0
 
 
+@pytest.fixture()
+def deterministic():
+    """torch's deterministic algorithms for the test: with more than one thread, the CPU scatter-add in the
+    backward of the pure-torch hash grid's gather (index_put_ with accumulate) adds in a thread-dependent
+    order, so two identical models drift apart in the last bits whatever their code; this makes it ordered."""
+    before = torch.are_deterministic_algorithms_enabled()
+    torch.use_deterministic_algorithms(True)
+    yield
+    torch.use_deterministic_algorithms(before)
+
+
 @pytest.mark.parametrize("loss_forms", [PAPER_FORMS, HOST_FORMS], ids=["paper-forms", "host-forms"])
-def test_lambda_h_zero_trains_the_baseline_bit_for_bit(tiny_dataset, tmp_path, loss_forms):
+def test_lambda_h_zero_trains_the_baseline_bit_for_bit(tiny_dataset, tmp_path, loss_forms, deterministic):
     """24 optimiser steps of casa-monosdf and of casa-sdf (lambda_H = 0, static w = 1) from the same seed,
-    through the whole gate ramp (tau = step / 24 passes tau_1 = 0.6): every parameter is bit-identical."""
+    through the whole gate ramp (tau = step / 24 passes tau_1 = 0.6): every parameter is bit-identical
+    (with deterministic algorithms: see the fixture)."""
     steps = ["--max-num-iterations", "24", "--optimizers.fields.scheduler.max-steps", "24"]
     base = harness("casa-monosdf", tiny_dataset, tmp_path, loss_forms + steps)
     full = harness("casa-sdf", tiny_dataset, tmp_path, loss_forms + steps + ["--pipeline.model.caladt.lambda-h", "0.0"])
