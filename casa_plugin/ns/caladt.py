@@ -124,20 +124,27 @@ class CaladtSDFField(CasaSDFField):
 
     def reset_xi_statistics(self) -> None:
         """Restart the running mean of xi over the near-surface training samples (see :meth:`xi_statistics`)."""
-        self._xi_sum = torch.zeros((), dtype=torch.float64)
-        self._xi_count = 0
+        self._xi_sum: Optional[Tensor] = None  # on the samples' device: no host sync in the training step
+        self._xi_count: Optional[Tensor] = None
 
     def xi_statistics(self) -> dict:
         """Mean xi over the near-surface samples (|f| < band) of the training steps with the gate open.
 
         Kept as plain attributes (not buffers): it restarts on resume. The 'constant' control uses it as c."""
-        count = int(self._xi_count)
+        count = int(self._xi_count) if self._xi_count is not None else 0
         return {"xi_mean": float(self._xi_sum) / count if count else None, "near_surface_samples": count}
+
+    def xi_mean_tensor(self) -> Optional[Tensor]:
+        """The running mean of :meth:`xi_statistics` as a 0-d tensor (no host sync), or None before any sample."""
+        if self._xi_count is None:
+            return None
+        return self._xi_sum / self._xi_count.clamp_min(1)
 
     def _accumulate_xi(self, sdf: Tensor, xi: Tensor) -> None:
         near = sdf.reshape(-1).abs() < self.caladt_band
-        self._xi_sum = self._xi_sum + xi[near].double().sum().cpu()
-        self._xi_count += int(near.sum())
+        total, count = xi[near].double().sum(), near.sum()
+        self._xi_sum = total if self._xi_sum is None else self._xi_sum + total
+        self._xi_count = count if self._xi_count is None else self._xi_count + count
 
     def _u_sem_signal(self, ray_samples: RaySamples, num_samples: int, like: Tensor) -> Tensor:
         """The ray pixel's U_sem for the 'angmf' signal. Training needs it (a missing map is a

@@ -260,7 +260,7 @@ class CasaSDFModel(CasaMonoSDFModel):
                 metrics["saua_prior_mass"] = self.prior_mass_record["prior_mass"]
                 if self.lambda_base is not None:
                     metrics["saua_lambda_base"] = self.lambda_base
-            xi = self.field.xi_statistics()["xi_mean"]
+            xi = self.field.xi_mean_tensor()
             if xi is not None:
                 metrics["caladt_xi_mean"] = xi
         return metrics

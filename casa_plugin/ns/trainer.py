@@ -257,16 +257,9 @@ class CasaTrainer(Trainer):
             "schedulers": {k: v.state_dict() for (k, v) in self.optimizers.schedulers.items()},
             "scalers": self.grad_scaler.state_dict(),
         }
-        tmp = ckpt_path.with_name(f".{ckpt_path.name}.tmp-{os.getpid()}")
-        try:
-            with open(tmp, "wb") as f:
-                torch.save(state, f)
-                f.flush()
-                os.fsync(f.fileno())
-            os.replace(tmp, ckpt_path)
-        except BaseException:
-            tmp.unlink(missing_ok=True)
-            raise
+        from casa_plugin.saua_cache import atomic_write
+
+        atomic_write(ckpt_path, lambda f: torch.save(state, f))
         if self.config.save_only_latest_checkpoint:
             for f in self.checkpoint_dir.glob("*.ckpt"):
                 if f != ckpt_path:

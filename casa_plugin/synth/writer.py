@@ -41,7 +41,7 @@ import numpy as np
 from . import priors as priors_mod
 from .cameras import HFOV_DEG, Camera, sample_cameras
 from .render import ValueNoise, render_geometry, render_view
-from casa_plugin.dataset.sdf_layout import jsonable
+from casa_plugin.dataset.sdf_layout import commit_output, jsonable
 
 from .scene import PRESET_LAYOUTS, gt_mesh_with_parts
 
@@ -231,13 +231,7 @@ def generate_dataset(output: Path, preset: str = "room", seed: int = 0, width: O
     tmp.mkdir()
     try:
         meta = _generate_into(tmp, preset, seed, width, height, num_views, log, cv2)
-        if output.exists():
-            old = output.parent / f".{output.name}.synth-old-{os.getpid()}"
-            os.replace(output, old)
-            os.replace(tmp, output)
-            shutil.rmtree(old)
-        else:
-            os.replace(tmp, output)
+        commit_output(tmp, output)
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)
         raise
