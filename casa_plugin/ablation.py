@@ -10,6 +10,9 @@ lambda_base), the exact commands and the machine. Extra flags (``extra``) are ap
 row. Finished rows are skipped on a rerun when their flags are unchanged; failed ones (or ones
 whose flags changed) are run again and, if they fail, reported as failed.
 
+With ``curve_every`` the runs keep a checkpoint every N steps, and each one is meshed and evaluated
+too: ``OUT/<table>_curve.csv`` and ``.png`` hold F-score against iterations (mean over seeds).
+
 A row may take one value from another row's run: ``xi_constant_from = "ROW"`` sets
 ``--pipeline.model.caladt.xi-constant`` to the mean near-surface xi that ROW's run of the same
 seed logged (the "+global sharpness" control).
@@ -21,6 +24,7 @@ import csv
 import json
 import os
 import platform
+import re
 import shlex
 import statistics
 import subprocess
@@ -136,9 +140,21 @@ def _xi_constant(table: str, row: Dict, seed: int, out: Path) -> float:
     return float(xi)
 
 
+def _checkpoint_steps(folder: Path) -> List[int]:
+    pattern = re.compile(r"^step-(\d+)\.ckpt$")
+    return sorted(int(m.group(1)) for f in (folder.iterdir() if folder.is_dir() else ()) if (m := pattern.match(f.name)))
+
+
+def _curve_point(step: int, result: Dict) -> Dict:
+    return {"step": step, "fscore": result["metrics"]["fscore"],
+            **{f"fscore_{k}": (result.get("regions") or {}).get(k, {}).get("fscore") for k in REGIONS},
+            "thin_recall": ((result.get("parts") or {}).get("thin") or {}).get("recall")}
+
+
 def run_row(table: str, row: Dict, seed: int, data: Path, out: Path, recipe: str, iterations: Optional[int],
-            resolution: int, thresholds: Path, extra: Sequence[str] = ()) -> Dict:
-    """Train, extract and evaluate one row for one seed; returns its status record."""
+            resolution: int, thresholds: Path, extra: Sequence[str] = (), curve_every: Optional[int] = None) -> Dict:
+    """Train, extract and evaluate one row for one seed (and, with ``curve_every``, every N-th step's
+    checkpoint: ``status["curve"]``); returns its status record."""
     row_dir = _row_dir(out, table, row["name"], seed)
     row_dir.mkdir(parents=True, exist_ok=True)
     status_path = row_dir / "status.json"
@@ -158,7 +174,8 @@ def run_row(table: str, row: Dict, seed: int, data: Path, out: Path, recipe: str
     flags += list(extra)
     if status_path.is_file():
         previous = json.loads(status_path.read_text())
-        if previous.get("state") == "finished" and previous.get("flags") == flags:
+        if (previous.get("state") == "finished" and previous.get("flags") == flags
+                and (curve_every is None or previous.get("curve_every") == curve_every)):
             return previous
         if previous.get("state") == "finished":
             print(f"casa ablate: {table} / {row['name']} / seed {seed}: flags changed since the finished run, "
@@ -166,15 +183,22 @@ def run_row(table: str, row: Dict, seed: int, data: Path, out: Path, recipe: str
     run_dir = _run_dir(row_dir, row["method"])
     train = _casa("train", "--method", row["method"], "--recipe", recipe, "--data", str(data), "--output-dir",
                   str(row_dir), "--experiment-name", "run", "--timestamp", "run", "--", *flags)
+    if curve_every:  # intermediate checkpoints only; the optimisation is the same
+        train += ["--steps-per-save", str(curve_every), "--save-only-latest-checkpoint", "False"]
     mesh = row_dir / "mesh.ply"
     metrics = row_dir / "metrics.json"
-    extract = _casa("extract-mesh", "--load-config", str(run_dir / "config.yml"), "--resolution", str(resolution),
-                    "--output", str(mesh))
-    evaluate = _casa("eval", "--mesh", str(mesh), "--gt", str(data / "gt_mesh.ply"), "--data", str(data),
+
+    def extract_cmd(mesh_path: Path, step: Optional[int] = None) -> List[str]:
+        return _casa("extract-mesh", "--load-config", str(run_dir / "config.yml"), "--resolution", str(resolution),
+                     *(["--step", str(step)] if step is not None else []), "--output", str(mesh_path))
+
+    def eval_cmd(mesh_path: Path, metrics_path: Path) -> List[str]:
+        return _casa("eval", "--mesh", str(mesh_path), "--gt", str(data / "gt_mesh.ply"), "--data", str(data),
                      "--protocol", "scannet", "--cull", "frustum-depth", "--regions", str(thresholds),
-                     "--output", str(metrics))
-    if (data / GT_PARTS_FILE).is_file():
-        evaluate += ["--parts", str(data / GT_PARTS_FILE)]
+                     *(["--parts", str(data / GT_PARTS_FILE)] if (data / GT_PARTS_FILE).is_file() else []),
+                     "--output", str(metrics_path))
+
+    extract, evaluate = extract_cmd(mesh), eval_cmd(mesh, metrics)
     status.update(flags=flags, commands=[_shown(c) for c in (train, extract, evaluate)])
     start = time.time()
     for stage, cmd in (("train", train), ("extract-mesh", extract), ("eval", evaluate)):
@@ -184,6 +208,21 @@ def run_row(table: str, row: Dict, seed: int, data: Path, out: Path, recipe: str
             status_path.write_text(json.dumps(status, indent=2))
             return status
     result = json.loads(metrics.read_text())
+    if curve_every:
+        curve = []
+        steps = _checkpoint_steps(run_dir / "nerfstudio_models")
+        for step in steps[:-1]:  # the last one is the run's own result
+            point_mesh, point_metrics = row_dir / "curve" / f"mesh-{step}.ply", row_dir / "curve" / f"metrics-{step}.json"
+            for cmd in (extract_cmd(point_mesh, step), eval_cmd(point_mesh, point_metrics)):
+                code = _run(cmd, log)
+                if code != 0:
+                    status.update(state="failed", failed_stage=f"curve (step {step})", returncode=code, log=str(log))
+                    status_path.write_text(json.dumps(status, indent=2))
+                    return status
+            curve.append(_curve_point(step, json.loads(point_metrics.read_text())))
+            point_mesh.unlink()
+        curve.append(_curve_point(steps[-1] if steps else -1, result))
+        status.update(curve_every=curve_every, curve=curve)
     status.update(state="finished", seconds=round(time.time() - start, 1), metrics=result["metrics"],
                   regions={k: v.get("fscore") for k, v in result.get("regions", {}).items()},
                   parts=result.get("parts"), prior_mass=_read_json(run_dir / "saua_mass.json"),
@@ -277,9 +316,48 @@ def write_table(table: Dict, statuses: Dict[str, List[Dict]], out: Path, header:
     return path
 
 
+def write_curve(table: Dict, statuses: Dict[str, List[Dict]], out: Path, header: str) -> Optional[Path]:
+    """``OUT/<table>_curve.csv`` (every row, seed and evaluated step) and ``_curve.png`` (F-score against
+    iterations, mean over seeds, one line per row); None when no run has a curve."""
+    records = [{"row": row["name"], "seed": r["seed"], **point} for row in table["rows"]
+               for r in statuses[row["name"]] if r.get("state") == "finished" for point in r.get("curve") or ()]
+    if not records:
+        return None
+    path = out / f"{table['table']}_curve.csv"
+    with path.open("w", newline="") as handle:
+        writer = csv.DictWriter(handle, fieldnames=list(records[0]))
+        writer.writeheader()
+        writer.writerows(records)
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(6.4, 4.0))
+    for name in dict.fromkeys(r["row"] for r in records):
+        by_step: Dict[int, List[float]] = {}
+        for r in records:
+            if r["row"] == name:
+                by_step.setdefault(r["step"] + 1, []).append(r["fscore"])
+        steps = sorted(by_step)
+        seeds = max(len(v) for v in by_step.values())
+        ax.plot(steps, [statistics.mean(by_step[s]) for s in steps], marker="o",
+                label=f"{name} ({seeds} seed{'s' if seeds > 1 else ''})")
+    ax.set_xlabel("iterations")
+    ax.set_ylabel("F-score (5 cm)")
+    ax.set_title(table["caption"], fontsize=9)
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=8)
+    fig.text(0.01, 0.005, header[:160], fontsize=5)
+    fig.tight_layout(rect=(0, 0.03, 1, 1))
+    fig.savefig(path.with_suffix(".png"), dpi=120)
+    plt.close(fig)
+    return path
+
+
 def run_tables(names: Sequence[str], data: Path, out: Path, recipe: str, iterations: Optional[int],
                seeds: Sequence[int], resolution: int, extra: Sequence[str] = (),
-               rows: Optional[Sequence[str]] = None) -> List[Path]:
+               rows: Optional[Sequence[str]] = None, curve_every: Optional[int] = None) -> List[Path]:
     """Every row x seed of the named tables (``extra``: ns-train flags appended to every row; ``rows``: only
     these rows, in this order; the tables still list the other rows' earlier results)."""
     out.mkdir(parents=True, exist_ok=True)
@@ -301,7 +379,8 @@ def run_tables(names: Sequence[str], data: Path, out: Path, recipe: str, iterati
         for row in _selected_rows(table, rows):
             for seed in seeds:
                 print(f"casa ablate: {name} / {row['name']} / seed {seed} ...", flush=True)
-                status = run_row(name, row, seed, data, out, recipe, iterations, resolution, thresholds, extra)
+                status = run_row(name, row, seed, data, out, recipe, iterations, resolution, thresholds, extra,
+                                 curve_every=curve_every)
                 print(f"casa ablate: {name} / {row['name']} / seed {seed}: {status['state']}"
                       + (f" F={status['metrics']['fscore']:.3f}" if status["state"] == "finished" else
                          f" at {status.get('failed_stage')} ({status.get('error') or 'log: ' + str(status.get('log'))})"),
@@ -312,6 +391,9 @@ def run_tables(names: Sequence[str], data: Path, out: Path, recipe: str, iterati
                 statuses[row["name"]] = [s for s in (_read_json(_row_dir(out, name, row["name"], seed) / "status.json")
                                                      for seed in seeds) if s is not None]
         written.append(write_table(table, statuses, out, header))
+        curve = write_curve(table, statuses, out, header)
+        if curve is not None:
+            written.append(curve)
     return written
 
 

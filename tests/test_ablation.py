@@ -4,6 +4,7 @@ runs every row on `tiny` and writes well-formed tables (resumable)."""
 from __future__ import annotations
 
 import csv
+import json
 import shutil
 
 import pytest
@@ -161,3 +162,26 @@ def test_table_shows_prior_mass_and_thin_part_scores(tmp_path):
     assert "0.800 ± 0.071" in line  # F over the two seeds
     assert "| 0.529 ± 0.000 | 0.505 ± 0.000 | 0.0130 ± 0.0000 | 0.021 ± 0.000 | 0.1000 ± 0.0000 | 2/2 |" in line
     assert "| Baseline |" in md and "0/0" in md  # rows not run yet are listed, empty
+
+
+@pytest.mark.slow
+def test_curve_evaluates_intermediate_checkpoints(tiny_dataset, tmp_path):
+    """--curve-every N meshes and evaluates every N-th step's checkpoint: F-score against iterations."""
+    from casa_plugin.cli import main as casa_main
+
+    data = tmp_path / "scene"
+    shutil.copytree(tiny_dataset, data)
+    out = tmp_path / "ablation"
+    argv = ["ablate", "--table", "components", "--row", "Baseline", "--data", str(data), "--max-num-iterations", "4",
+            "--resolution", "24", "--output", str(out), "--curve-every", "2"]
+    assert casa_main(argv) == 0
+    status = json.loads((out / "runs" / "components" / "baseline" / "seed0" / "status.json").read_text())
+    assert status["state"] == "finished", status
+    assert [p["step"] for p in status["curve"]] == [2, 3]  # step 2's checkpoint, then the run's final one
+    assert status["curve"][-1]["fscore"] == status["metrics"]["fscore"]
+    with (out / "components_curve.csv").open() as handle:
+        records = list(csv.DictReader(handle))
+    assert [(r["row"], int(r["step"])) for r in records] == [("Baseline", 2), ("Baseline", 3)]
+    assert all(0.0 <= float(r["fscore"]) <= 1.0 for r in records)
+    assert (out / "components_curve.png").stat().st_size > 0
+    assert not list((out / "runs").rglob("curve/mesh-*.ply"))  # intermediate meshes are not kept

@@ -4,6 +4,7 @@
     casa ablate --table components --data DIR [--recipe cpu] [--max-num-iterations N] [--seeds 0,1] --output OUT
     casa ablate --table components --data DIR --set pipeline.model.saua.lambda-base=1.0 --output OUT
     casa ablate --table components --data DIR --output OUT -- --pipeline.model.saua.eta 2.0
+    casa ablate --table components --data DIR --output OUT --row Baseline --curve-every 500
 
 Each row x seed: ``casa train`` (subprocess), ``casa extract-mesh``, ``casa eval`` (ScanNet protocol,
 frustum-depth culling, region-aware F-scores). Writes OUT/<table>.md and .csv (mean ± std over
@@ -37,6 +38,9 @@ def add_parser(subparsers) -> None:
     p.add_argument("--row", dest="rows", action="append", default=None, metavar="NAME",
                    help="run only this row (repeatable; run in the order given; the table keeps the other rows' "
                         "earlier results)")
+    p.add_argument("--curve-every", type=int, default=None, metavar="N",
+                   help="also mesh and evaluate every N-th step's checkpoint: OUT/<table>_curve.csv and .png "
+                        "(F-score against iterations)")
     p.add_argument("ns_train_args", nargs=argparse.REMAINDER, help="after '--': ns-train flags for every row")
     p.set_defaults(func=run)
 
@@ -75,9 +79,9 @@ def run(args) -> int:
         raise CasaError(f"--seeds must be comma-separated integers, got '{args.seeds}'") from err
     try:
         written = run_tables(names, args.data, args.output, args.recipe, args.max_num_iterations, seeds,
-                             args.resolution, extra, rows=args.rows)
+                             args.resolution, extra, rows=args.rows, curve_every=args.curve_every)
     except (RuntimeError, KeyError) as err:
         raise CasaError(str(err).strip("'\"")) from err
     for path in written:
-        print(f"casa ablate: wrote {path} and {path.with_suffix('.csv')}")
+        print(f"casa ablate: wrote {path} and {path.with_suffix('.png' if path.suffix == '.csv' else '.csv')}")
     return 0

@@ -20,6 +20,8 @@ def add_parser(subparsers) -> None:
     p = subparsers.add_parser("extract-mesh", help="extract the mesh of a trained run (metric GT frame)",
                               description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--load-config", type=Path, required=True, help="config.yml of the run")
+    p.add_argument("--step", type=int, default=None,
+                   help="the checkpoint of this step (default: the newest readable one)")
     p.add_argument("--resolution", type=int, default=512, help="grid points per axis (default: %(default)s)")
     p.add_argument("--output", type=Path, required=True, help="output mesh (.ply)")
     p.add_argument("--block", type=int, default=64, help="cells per block edge; memory knob (default: %(default)s)")
@@ -73,7 +75,7 @@ def run(args) -> int:
     if args.resolution < 16:
         raise CasaError(f"--resolution {args.resolution} is too small (>= 16)")
     try:
-        loaded = load_run(args.load_config, device=args.device)
+        loaded = load_run(args.load_config, device=args.device, step=args.step)
     except CheckpointError as err:
         raise CasaError(str(err)) from err
     print(f"casa extract-mesh: checkpoint {loaded.checkpoint} (step {loaded.step} of {loaded.max_num_iterations})")

@@ -51,10 +51,26 @@ def _load_checkpoint(path: Path, device: str) -> dict:
     return load_state(path, device)
 
 
-def load_run(config_path: Path, device: Optional[str] = None) -> LoadedRun:
+def _step_checkpoint(folder: Path, step: int, device: str):
+    """The checkpoint of ``step`` in ``folder`` and its state (the steps there are named when it is missing)."""
+    from casa_plugin.ns.trainer import checkpoint_files, load_state
+
+    files = dict(checkpoint_files(folder))
+    if step not in files:
+        raise FileNotFoundError(f"no checkpoint of step {step} in {folder} (steps there: "
+                                f"{', '.join(str(s) for s in sorted(files)) or 'none'}); keep intermediate checkpoints "
+                                "with --steps-per-save N --save-only-latest-checkpoint False")
+    try:
+        return files[step], load_state(files[step], device)
+    except Exception as err:  # noqa: BLE001 - any failure to read means the file is unusable
+        raise ValueError(f"{files[step]} cannot be read ({type(err).__name__}: {err})") from None
+
+
+def load_run(config_path: Path, device: Optional[str] = None, step: Optional[int] = None) -> LoadedRun:
     """The run's pipeline with its newest READABLE checkpoint (unreadable newer ones are named in a
-    warning on stderr). Refused with a CheckpointError: no config, no checkpoint, none readable, or
-    a checkpoint with NaN/Inf parameters (a diverged run)."""
+    warning on stderr), or with the checkpoint of ``step``. Refused with a CheckpointError: no config,
+    no checkpoint, none readable, no checkpoint of that step, or a checkpoint with NaN/Inf parameters
+    (a diverged run)."""
     import yaml
 
     from nerfstudio.engine.trainer import TrainerConfig
@@ -75,7 +91,10 @@ def load_run(config_path: Path, device: Optional[str] = None) -> LoadedRun:
         ckpt_dir = config.get_checkpoint_dir()
     device = device or ("cuda" if torch.cuda.is_available() else "cpu")
     try:
-        ckpt, state = newest_readable_checkpoint(ckpt_dir, device)
+        if step is None:
+            ckpt, state = newest_readable_checkpoint(ckpt_dir, device)
+        else:
+            ckpt, state = _step_checkpoint(ckpt_dir, step, device)
     except (FileNotFoundError, ValueError) as err:
         raise CheckpointError(str(err)) from None
     bad = non_finite_tensors(state["pipeline"])
