@@ -30,7 +30,7 @@ from iteration_cost import CONFIGS  # noqa: E402
 
 
 def build(method: str, config_name: str, data: Path, device: str, extra=()):
-    from casa_plugin.cli.train import build_config, trainer_argv
+    from casa_plugin.experiments.stages import build_config, trainer_argv
     from casa_plugin.ns.harness import Harness
 
     recipe, flags = CONFIGS[config_name]

@@ -31,7 +31,7 @@ from benchutil import machine, rss_mb, timed_step  # noqa: E402
 
 
 def variant_harness(row: dict, data: Path, device: str, recipe: str = "cpu", extra=()):
-    from casa_plugin.cli.train import build_config, trainer_argv
+    from casa_plugin.experiments.stages import build_config, trainer_argv
     from casa_plugin.ns.harness import Harness
 
     argv = trainer_argv(row["method"], recipe, data, Path(tempfile.mkdtemp()), "profile", "run",
@@ -63,13 +63,13 @@ def fscore_curve(row: dict, data: Path, steps: int, every: int, device: str, res
     import numpy as np
     import trimesh
 
-    from casa_plugin.cli.extract_mesh import extract_run_mesh
+    from casa_plugin.experiments.stages import budget_flags
+    from casa_plugin.ns.extraction import extract_run_mesh
     from casa_plugin.core.culling import load_views
     from casa_plugin.core.evaluation import cull_mesh, scannet_protocol
     from casa_plugin.ns.checkpoint import LoadedRun
 
-    h = variant_harness(row, data, device, extra=["--max-num-iterations", str(steps),
-                                                   "--optimizers.fields.scheduler.max-steps", str(steps)])
+    h = variant_harness(row, data, device, extra=budget_flags(steps))
     views, _ = load_views(data)
     gt = trimesh.load(data / "gt_mesh.ply", process=False)
     curve = []
@@ -91,7 +91,7 @@ def fscore_curve(row: dict, data: Path, steps: int, every: int, device: str, res
 
 
 def memory_of(row_name: str, data: Path, device: str) -> float:
-    from casa_plugin.ablation import load_table
+    from casa_plugin.experiments.ablation import load_table
 
     row = next(r for r in load_table("components")["rows"] if r["name"] == row_name)
     h = variant_harness(row, data, device)
@@ -116,7 +116,7 @@ def main() -> int:
     args = parser.parse_args()
     import torch
 
-    from casa_plugin.ablation import ensure_uncertainty, load_table
+    from casa_plugin.experiments.ablation import ensure_uncertainty, load_table
 
     device = args.device or ("cuda" if torch.cuda.is_available() else "cpu")
     if args._memory:

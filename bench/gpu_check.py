@@ -26,6 +26,8 @@ import sys
 import time
 from pathlib import Path
 
+from casa_plugin.experiments.stages import budget_flags
+
 ROOT = Path(__file__).resolve().parent.parent
 PAPER_S_PER_IT, PAPER_PEAK_GB = 0.226, 8.93  # the paper's figures (RTX 4090)
 CUDA_TESTS = ["tests/test_casa_sdf.py", "-m", "not slow"]
@@ -58,8 +60,7 @@ def stages(work: Path, steps: int) -> list:
         ("precompute", _casa("precompute", "--data", str(data), "--kappa", "synthetic", "--device", "cuda", "--force"),
          _casa("precompute", "--help"), 120),
         ("train-short", _casa("train", "--method", "casa-sdf", "--recipe", "cpu", "--data", str(data), "--output-dir",
-                              str(run), "--", "--max-num-iterations", "300", "--optimizers.fields.scheduler.max-steps",
-                              "300", "--machine.device-type", "cuda", "--pipeline.model.saua.schedule", "uniform"),
+                              str(run), "--", *budget_flags(300), "--machine.device-type", "cuda", "--pipeline.model.saua.schedule", "uniform"),
          _casa("train", "--help"), 120),
         ("extract", _casa("extract-mesh", "--load-config", str(config), "--resolution", "512", "--device", "cuda",
                           "--output", str(work / "mesh512.ply")),

@@ -22,7 +22,7 @@ from iteration_cost import CONFIGS  # noqa: E402
 
 
 def build(method: str, config_name: str, data: Path, device: str):
-    from casa_plugin.cli.train import build_config, trainer_argv
+    from casa_plugin.experiments.stages import build_config, trainer_argv
     from casa_plugin.ns.harness import Harness
 
     recipe, flags = CONFIGS[config_name]
@@ -46,7 +46,7 @@ def main() -> int:
         parser.error("--iters must be >= 20")
     import torch
 
-    from casa_plugin.ablation import ensure_uncertainty
+    from casa_plugin.experiments.ablation import ensure_uncertainty
 
     device = args.device or ("cuda" if torch.cuda.is_available() else "cpu")
     data = room_data(args.data)

@@ -45,6 +45,9 @@ from typing import BinaryIO, Callable, Dict, List, Optional, Sequence, Tuple
 
 import numpy as np
 
+from casa_plugin.fileio import (atomic_save_npy, atomic_write, atomic_write_bytes, atomic_write_json,  # noqa: F401
+                              remove_stale_temporaries, sha1_file)
+
 CACHE_DIRNAME = "casa_uncertainty"
 MANIFEST_NAME = "manifest.json"
 CACHE_FORMAT = "casa-sdf SAUA uncertainty cache"
@@ -89,14 +92,6 @@ def default_cache_dir(data_dir: Path) -> Path:
     return Path(data_dir) / CACHE_DIRNAME
 
 
-def sha1_file(path: Path) -> str:
-    h = hashlib.sha1()
-    with open(path, "rb") as f:
-        for chunk in iter(lambda: f.read(1 << 20), b""):
-            h.update(chunk)
-    return h.hexdigest()
-
-
 def _sha1_json(obj) -> str:
     return hashlib.sha1(json.dumps(obj, sort_keys=True).encode()).hexdigest()
 
@@ -122,51 +117,6 @@ class Fingerprinter:
         fp = {"path": name, "size": int(st.st_size), "mtime_ns": int(st.st_mtime_ns), "sha1": sha}
         self.memo[key] = fp
         return dict(fp)
-
-
-def atomic_write(path: Path, write: Callable[[BinaryIO], None]) -> None:
-    """``write(file)`` into a temporary sibling of ``path``, flush, fsync and ``os.replace`` it onto ``path``:
-    readers see the old file or the whole new one, never a partial file (a failure removes the temporary)."""
-    path = Path(path)
-    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
-    try:
-        with open(tmp, "wb") as f:
-            write(f)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        tmp.unlink(missing_ok=True)
-        raise
-
-
-def atomic_write_bytes(path: Path, data: bytes) -> None:
-    """Write ``data`` to ``path`` atomically (:func:`atomic_write`)."""
-    atomic_write(path, lambda f: f.write(data))
-
-
-def atomic_save_npy(path: Path, array: np.ndarray) -> Dict:
-    """Atomically save an array as .npy; returns {file, size, sha1} of what was written."""
-    import io
-
-    buf = io.BytesIO()
-    np.save(buf, array, allow_pickle=False)
-    data = buf.getvalue()
-    atomic_write_bytes(path, data)
-    return {"file": Path(path).name, "size": len(data), "sha1": hashlib.sha1(data).hexdigest()}
-
-
-def atomic_write_json(path: Path, obj) -> None:
-    atomic_write_bytes(path, (json.dumps(obj, indent=1, sort_keys=True) + "\n").encode())
-
-
-def remove_stale_temporaries(folder: Path) -> int:
-    """Delete temporary files left by a killed run (``.NAME.tmp-PID``); returns how many."""
-    n = 0
-    for p in Path(folder).glob(".*.tmp-*"):
-        p.unlink(missing_ok=True)
-        n += 1
-    return n
 
 
 def _output_valid(folder: Path, record: Optional[Dict]) -> bool:

@@ -9,7 +9,7 @@ import shutil
 
 import pytest
 
-from casa_plugin.ablation import TABLES, load_table
+from casa_plugin.experiments.ablation import TABLES, load_table
 
 
 def flags(table, row):
@@ -53,7 +53,7 @@ def test_signal_table_runs_without_saua():
 
 
 def test_row_selection_keeps_the_given_order():
-    from casa_plugin.ablation import _selected_rows
+    from casa_plugin.experiments.ablation import _selected_rows
 
     table = load_table("components")
     assert [r["name"] for r in _selected_rows(table, ["+CALADT", "Baseline"])] == ["+CALADT", "Baseline"]
@@ -63,7 +63,7 @@ def test_row_selection_keeps_the_given_order():
 
 
 def test_set_flags_and_list(capsys):
-    from casa_plugin.ablation import parse_set_flags
+    from casa_plugin.experiments.ablation import parse_set_flags
     from casa_plugin.cli import main as casa_main
 
     assert parse_set_flags(["pipeline.model.saua.lambda-base=1.0", "--max-num-iterations=500"]) == [
@@ -146,7 +146,7 @@ def test_ablate_all_on_tiny(tiny_dataset, tmp_path):
 
 
 def test_table_shows_prior_mass_and_thin_part_scores(tmp_path):
-    from casa_plugin.ablation import write_table
+    from casa_plugin.experiments.ablation import write_table
 
     table = load_table("components")
     done = {"state": "finished", "seed": 0, "commands": ["casa train ..."],

@@ -7,7 +7,7 @@ import math
 import pytest
 
 from casa_plugin.cli.train import build_config, trainer_argv
-from casa_plugin.recipes import available_recipes, load_recipe, recipe_flags
+from casa_plugin.experiments.recipes import available_recipes, load_recipe, recipe_flags
 
 
 def config_for(recipe, extra=()):

@@ -57,7 +57,7 @@ def test_short_training_decreases_loss_and_meshes_near_gt(tiny_dataset, tmp_path
 
     import trimesh
 
-    from casa_plugin.cli.extract_mesh import extract_run_mesh
+    from casa_plugin.ns.extraction import extract_run_mesh
     from casa_plugin.core.metrics import nearest_distances, sample_surface
     from casa_plugin.ns.checkpoint import LoadedRun
 

@@ -46,7 +46,7 @@ def add_parser(subparsers) -> None:
 
 
 def run(args) -> int:
-    from casa_plugin.ablation import TABLES, load_table, parse_set_flags, row_command_line, run_tables
+    from casa_plugin.experiments.ablation import TABLES, load_table, parse_set_flags, row_command_line, run_tables
     from casa_plugin.cli import CasaError
 
     try:

@@ -45,7 +45,7 @@ def add_parser(subparsers) -> None:
 
 def _reference(preset: str, seed: int, iterations: int) -> Optional[Dict]:
     """The Baseline's figures from docs/results (a source checkout) for this scene and budget, or None."""
-    from casa_plugin.recipes import recipes_dir
+    from casa_plugin.experiments.recipes import recipes_dir
 
     path = recipes_dir().parent / "docs" / "results" / "demo_reference.json"
     if not path.is_file():
@@ -64,8 +64,8 @@ def _stage(text: str) -> None:
 
 def run(args) -> int:
     from casa_plugin.cli import CasaError
-    from casa_plugin.cli.extract_mesh import extract_run_mesh
-    from casa_plugin.cli.train import build_config, trainer_argv
+    from casa_plugin.ns.extraction import extract_run_mesh
+    from casa_plugin.experiments.stages import budget_flags, build_config, train, trainer_argv
     from casa_plugin.ns.checkpoint import load_run
     from casa_plugin.synth import generate_dataset
 
@@ -81,7 +81,7 @@ def run(args) -> int:
         generate_dataset(data, preset=args.preset, seed=args.seed)
     timings["synth_s"] = round(time.time() - t0, 1)
 
-    from casa_plugin.ablation import load_table
+    from casa_plugin.experiments.ablation import load_table
 
     rows = {r["name"]: r for r in load_table("components")["rows"]}
     if args.row not in rows or rows[args.row].get("xi_constant_from"):
@@ -103,9 +103,8 @@ def run(args) -> int:
     _stage(f"3/5 training {method} ({args.row}) with the cpu recipe")
     caladt_on = row["flags"].get("pipeline.model.caladt.lambda-h", 1.0) != 0.0 and \
         row["flags"].get("pipeline.model.caladt.signal", "curvature") == "curvature"
-    extra = list(row["argv"]) + (DEMO_CALADT_FLAGS if caladt_on else []) + ([] if args.max_num_iterations is None else [
-        "--max-num-iterations", str(args.max_num_iterations),
-        "--optimizers.fields.scheduler.max-steps", str(args.max_num_iterations)])
+    extra = list(row["argv"]) + (DEMO_CALADT_FLAGS if caladt_on else []) + (
+        [] if args.max_num_iterations is None else budget_flags(args.max_num_iterations))
     argv = trainer_argv(method, "cpu", data, out / "runs", "demo", "run", extra)
     config = build_config(method, argv)
     config_path = config.get_base_dir() / "config.yml"
@@ -120,9 +119,7 @@ def run(args) -> int:
         print(f"reusing the finished run at {config_path} (pass --fresh to retrain)")
     else:
         print(f"ns-train {method} {' '.join(argv)}", flush=True)
-        from nerfstudio.scripts.train import main as ns_train_main
-
-        ns_train_main(config)
+        train(config)
     timings["train_s"] = round(time.time() - t0, 1)
 
     _stage(f"4/5 extracting the mesh at {args.resolution}^3 (metric GT frame)")

@@ -35,42 +35,10 @@ def add_parser(subparsers) -> None:
     p.set_defaults(func=run)
 
 
-def extract_run_mesh(run, resolution: int, block: int = 64, frame: str = "gt", verbose: bool = True,
-                     levels: int = 4, stats=None, vertex_colors: bool = False):
-    """Mesh (trimesh.Trimesh) of a loaded run's SDF over its scene box, in ``frame``."""
-    import trimesh
-
-    from casa_plugin.core.frames import apply_transform
-    from casa_plugin.core.mesh import extract_mesh
-
-    model = run.pipeline.model
-    device = str(next(model.parameters()).device)
-    aabb = model.scene_box.aabb.detach().cpu().numpy()
-    last = [0.0]
-
-    def progress(done: int, total: int) -> None:
-        if verbose and (time.time() - last[0] > 5.0 or done == total):
-            last[0] = time.time()
-            print(f"  marching cubes: block {done}/{total}", flush=True)
-
-    def sdf_fn(points):
-        return model.field.forward_geonetwork(points)[:, 0]
-
-    vertices, faces = extract_mesh(sdf_fn, aabb[0], aabb[1], resolution, block=block, device=device,
-                                   progress=progress, levels=levels, stats=stats)
-    colors = None
-    if vertex_colors:
-        from casa_plugin.ns.mesh_colors import field_vertex_colors
-
-        colors = field_vertex_colors(model.field, vertices, device=device)  # field-frame vertices
-    if frame == "gt":
-        vertices = apply_transform(run.field_to_gt, vertices)
-    return trimesh.Trimesh(vertices, faces, vertex_colors=colors, process=False)
-
-
 def run(args) -> int:
     from casa_plugin.cli import CasaError
     from casa_plugin.ns.checkpoint import CheckpointError, load_run
+    from casa_plugin.ns.extraction import extract_run_mesh
 
     if args.resolution < 16:
         raise CasaError(f"--resolution {args.resolution} is too small (>= 16)")

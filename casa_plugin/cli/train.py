@@ -24,7 +24,7 @@ import argparse
 from pathlib import Path
 from typing import List, Optional
 
-METHODS = ("casa-monosdf", "casa-sdf")
+from casa_plugin.experiments.stages import METHODS, build_config, trainer_argv  # noqa: F401 (bench scripts)
 
 
 def add_parser(subparsers) -> None:
@@ -45,53 +45,22 @@ def add_parser(subparsers) -> None:
     p.set_defaults(func=run)
 
 
-def trainer_argv(method: str, recipe: str, data: Optional[Path], output_dir: Path,
-                 experiment_name: Optional[str], timestamp: str, extra: List[str]) -> List[str]:
-    """The ns-train argument list (without the method name) that ``casa train`` runs."""
-    from casa_plugin.recipes import recipe_flags
-
-    argv = recipe_flags(recipe)
-    if data is not None:
-        argv += ["--pipeline.datamanager.data", str(data)]  # what ns-train's --data alias sets
-        argv += ["--experiment-name", experiment_name or Path(data).resolve().name]
-    argv += ["--output-dir", str(output_dir), "--timestamp", timestamp]
-    if "--vis" not in extra:
-        argv += ["--vis", "tensorboard"]
-    return argv + extra
-
-
-def build_config(method: str, argv: List[str]):
-    """Parse ``argv`` against the method's defaults exactly as ns-train would (tyro)."""
-    import tyro
-
-    from casa_plugin.ns.method_configs import method_trainer_config
-
-    default = method_trainer_config(method)
-    # ns-train parses with FlagConversionOff (booleans take explicit True/False values)
-    return tyro.cli(tyro.conf.FlagConversionOff[type(default)], default=default, args=argv)
-
-
 def validate_training_data(config) -> None:
-    """Validate the dataset a parsed TrainerConfig reads (cameras, images, priors, pairs, paths)."""
+    """The dataset check of :func:`casa_plugin.experiments.stages.validate_training_data`, as a CasaError."""
     from casa_plugin.cli import CasaError
-    from casa_plugin.dataset.validate import DataFormatError, validate_dataset
-    from casa_plugin.ns.data import CasaDataParserConfig
+    from casa_plugin.dataset.validate import DataFormatError
+    from casa_plugin.experiments import stages
 
-    datamanager = config.pipeline.datamanager
-    parser = datamanager.dataparser
-    if not isinstance(parser, CasaDataParserConfig):
-        return
-    data = getattr(datamanager, "data", None) or parser.data
     try:
-        validate_dataset(Path(data), allow_external_paths=parser.allow_external_paths,
-                         include_mono_prior=parser.include_mono_prior)
+        stages.validate_training_data(config)
     except DataFormatError as err:
         raise CasaError(str(err)) from None
 
 
 def run(args) -> int:
     from casa_plugin.cli import CasaError
-    from casa_plugin.recipes import available_recipes, load_recipe, recipe_flags
+    from casa_plugin.experiments.recipes import available_recipes, load_recipe, recipe_flags
+    from casa_plugin.experiments.stages import train
 
     if args.list_recipes:
         for name in available_recipes():
@@ -125,8 +94,5 @@ def run(args) -> int:
     # the whole dataset is checked here, before nerfstudio prints the config: a bad camera, image
     # or prior is one line (and exit status 2), not a traceback after the config dump
     validate_training_data(config)
-    from nerfstudio.scripts.train import main as ns_train_main
-
-    ns_train_main(config)
-    print(f"casa train: config written to {config.get_base_dir() / 'config.yml'}", flush=True)
+    print(f"casa train: config written to {train(config)}", flush=True)
     return 0

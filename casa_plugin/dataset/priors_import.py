@@ -254,7 +254,7 @@ def write_priors(data_dir: Path, meta: Dict, depths: Sequence[Optional[np.ndarra
     to a temporary name and renamed). ``record`` goes to ``meta['casa_priors']``.
     Returns (depth maps written, normal maps written).
     """
-    from casa_plugin.saua_cache import atomic_save_npy
+    from casa_plugin.fileio import atomic_save_npy
 
     (Path(data_dir) / OUTPUT_DIRNAME).mkdir(exist_ok=True)
     n_depth = n_normal = 0

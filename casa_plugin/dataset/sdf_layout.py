@@ -69,7 +69,7 @@ def write_meta(folder: Path, meta: Dict) -> Path:
     Floats are written with Python's shortest round-trip repr, so matrices survive a
     write/read exactly. Returns the path written.
     """
-    from casa_plugin.saua_cache import atomic_write_bytes
+    from casa_plugin.fileio import atomic_write_bytes
 
     path = Path(folder) / META_NAME
     atomic_write_bytes(path, (json.dumps(jsonable(meta), indent=2, sort_keys=True) + "\n").encode())
@@ -256,7 +256,7 @@ def covisibility_pairs(Ks: Sequence[np.ndarray], c2ws: Sequence[np.ndarray], wid
 
 def write_pairs(folder: Path, pairs: Sequence[Sequence[int]]) -> Path:
     """``pairs.txt``: one line per reference view, ``ref src1 src2 ...`` (what ``casa-data`` reads)."""
-    from casa_plugin.saua_cache import atomic_write_bytes
+    from casa_plugin.fileio import atomic_write_bytes
 
     path = Path(folder) / PAIRS_NAME
     text = "".join(" ".join(str(v) for v in [i, *row]) + "\n" for i, row in enumerate(pairs))

@@ -203,7 +203,7 @@ class CasaSDFModel(CasaMonoSDFModel):
         # multi-process training: the run folder's files come from rank 0 (as nerfstudio's checkpoints)
         if self.run_dir is None or not comms.is_main_process():
             return
-        from casa_plugin.saua_cache import atomic_write_json
+        from casa_plugin.fileio import atomic_write_json
 
         self.run_dir.mkdir(parents=True, exist_ok=True)
         atomic_write_json(self.run_dir / name, record)

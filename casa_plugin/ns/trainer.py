@@ -257,7 +257,7 @@ class CasaTrainer(Trainer):
             "schedulers": {k: v.state_dict() for (k, v) in self.optimizers.schedulers.items()},
             "scalers": self.grad_scaler.state_dict(),
         }
-        from casa_plugin.saua_cache import atomic_write
+        from casa_plugin.fileio import atomic_write
 
         atomic_write(ckpt_path, lambda f: torch.save(state, f))
         if self.config.save_only_latest_checkpoint:

@@ -16,7 +16,7 @@ from typing import Dict, List
 def recipes_dir() -> Path:
     """The folder of recipe files: ``configs/`` of a source checkout (editable install), else the
     copy a wheel installs as the data package ``casa_plugin.configs``."""
-    checkout = Path(__file__).resolve().parent.parent / "configs"
+    checkout = Path(__file__).resolve().parents[2] / "configs"
     if checkout.is_dir():
         return checkout
     return Path(str(resources.files("casa_plugin.configs")))

@@ -34,7 +34,8 @@ import tomllib
 from pathlib import Path
 from typing import Dict, List, Optional, Sequence
 
-from casa_plugin.recipes import flags_to_argv, recipes_dir
+from casa_plugin.experiments.recipes import flags_to_argv, recipes_dir
+from casa_plugin.experiments.stages import budget_flags
 
 TABLES = ("components", "schedules", "sources", "signal")
 METRIC_LABELS = {"acc": "Acc ↓", "comp": "Comp ↓", "prec": "Prec ↑", "recall": "Recall ↑", "fscore": "F-score ↑"}
@@ -103,9 +104,12 @@ def _run(cmd: List[str], log: Path) -> int:
 
 def ensure_uncertainty(data: Path, log: Path) -> None:
     """SAUA rows need the caches; for datasets with simulated kappa (casa synth) make them here."""
-    if (data / "casa_uncertainty" / "manifest.json").is_file():
+    from casa_plugin.dataset.validate import read_meta
+    from casa_plugin.saua_cache import MANIFEST_NAME, default_cache_dir
+
+    if (default_cache_dir(data) / MANIFEST_NAME).is_file():
         return
-    meta = json.loads((data / "meta_data.json").read_text())
+    meta = read_meta(data, allow_external_paths=True, check_files=False)
     if not all("kappa_path" in f for f in meta["frames"]):
         raise RuntimeError(f"{data} has no SAUA caches: run `casa precompute --data {data} --kappa angmf "
                            "--angmf-checkpoint scannet.pt` first")
@@ -161,8 +165,7 @@ def run_row(table: str, row: Dict, seed: int, data: Path, out: Path, recipe: str
     log = row_dir / "log.txt"
     flags = [*row["argv"], "--machine.seed", str(seed)]
     if iterations is not None:
-        flags += ["--max-num-iterations", str(iterations), "--optimizers.fields.scheduler.max-steps", str(iterations),
-                  "--steps-per-save", str(iterations)]
+        flags += [*budget_flags(iterations), "--steps-per-save", str(iterations)]
     status = {"table": table, "row": row["name"], "seed": seed, "method": row["method"]}
     try:
         if row.get("xi_constant_from"):

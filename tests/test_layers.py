@@ -1,0 +1,158 @@
+"""The package's import rule, read from the source (ast; nothing is imported): imports go downwards.
+
+    cli            may import everything; nothing imports cli
+    experiments    recipes, ablation tables, the train/extract/evaluate stages
+    ns             nerfstudio subclasses and method configs
+    evaluation     protocols, culling, regions, error maps
+    saua           SAUA cache, kappa sources, pre-computation
+    synth, omnidata, angmf
+    dataset        the sdfstudio layout on disk (no nerfstudio)
+    geometry       frames, cameras, meshes, rasterisation, TSDF
+    core           pure tensor math
+    fileio         atomic writes and hashes (standard library and numpy only)
+
+Every import is checked, also those inside functions. ``ALLOWED_EXCEPTIONS`` lists the imports
+that still break the rule, each by (importing module, imported module): it may only shrink.
+The benchmarks (``bench/``) use the package's API and never the command line's modules.
+"""
+
+from __future__ import annotations
+
+import ast
+from pathlib import Path
+from typing import Dict, Iterator, Optional, Set, Tuple
+
+ROOT = Path(__file__).resolve().parents[1]
+PACKAGE = "casa_plugin"
+
+_BELOW_NS = {"core", "geometry", "dataset", "saua", "angmf", "fileio"}
+#: layer -> the layers its modules may import (its own included)
+MAY_IMPORT: Dict[str, Set[str]] = {
+    "fileio": set(),
+    "core": {"core"},
+    "geometry": {"core", "geometry"},
+    "dataset": {"core", "geometry", "dataset", "fileio"},
+    "angmf": {"core", "angmf"},
+    "omnidata": {"core", "geometry", "dataset", "fileio", "omnidata"},
+    "synth": {"core", "geometry", "dataset", "fileio", "synth"},
+    "saua": {"core", "geometry", "dataset", "angmf", "fileio", "saua"},
+    "evaluation": {"core", "geometry", "dataset", "fileio", "evaluation"},
+    "ns": _BELOW_NS | {"ns"},
+    "experiments": _BELOW_NS | {"ns", "evaluation", "synth", "omnidata", "experiments"},
+    "cli": {"fileio", "core", "geometry", "dataset", "angmf", "omnidata", "synth", "saua", "evaluation", "ns",
+            "experiments", "cli", "package"},
+    "package": set(),
+    "bench": {"fileio", "core", "geometry", "dataset", "angmf", "omnidata", "synth", "saua", "evaluation", "ns",
+              "experiments", "package"},
+}
+#: modules outside a layer folder -> their layer
+TOP_LEVEL = {"casa_plugin": "package", "casa_plugin.fileio": "fileio", "casa_plugin.saua_cache": "saua"}
+
+#: (importer, imported) pairs that still break the rule; remove a line when its import is fixed
+ALLOWED_EXCEPTIONS: Set[Tuple[str, str]] = {
+    # culling reads meta_data.json: it leaves core for evaluation/
+    ("casa_plugin.core.culling", "casa_plugin.dataset.validate"),
+}
+
+
+def layer_of(module: str) -> Optional[str]:
+    """The layer of a module of the package (None outside it)."""
+    if module in TOP_LEVEL:
+        return TOP_LEVEL[module]
+    parts = module.split(".")
+    if parts[0] != PACKAGE:
+        return None
+    if len(parts) >= 2 and parts[1] in MAY_IMPORT:
+        return parts[1]
+    raise AssertionError(f"{module} is in no layer: put it in a layer folder or name it in TOP_LEVEL")
+
+
+def module_name(path: Path) -> str:
+    rel = path.relative_to(ROOT).with_suffix("")
+    parts = list(rel.parts)
+    if parts[-1] == "__init__":
+        parts = parts[:-1]
+    return ".".join(parts)
+
+
+def imports_of(source: str, module: str, is_package: bool = False) -> Iterator[Tuple[str, int]]:
+    """(imported module, line) of every import statement of a module's source, relative imports resolved."""
+    package = module if is_package else module.rpartition(".")[0]
+    for node in ast.walk(ast.parse(source)):
+        if isinstance(node, ast.Import):
+            for alias in node.names:
+                yield alias.name, node.lineno
+        elif isinstance(node, ast.ImportFrom):
+            if node.level:
+                base = package.split(".")
+                base = base[: len(base) - node.level + 1]
+                target = ".".join(base + ([node.module] if node.module else []))
+            else:
+                target = node.module or ""
+            yield target, node.lineno
+            for alias in node.names:  # `from casa_plugin import saua_cache` imports a module
+                yield f"{target}.{alias.name}", node.lineno
+
+
+def _package_module(target: str) -> Optional[str]:
+    """``casa_plugin.core.saua.X`` -> the importable module ``casa_plugin.core.saua`` (as far as files exist)."""
+    if not (target == PACKAGE or target.startswith(PACKAGE + ".")):
+        return None
+    parts = target.split(".")
+    for n in range(len(parts), 0, -1):
+        candidate = ROOT.joinpath(*parts[:n])
+        if candidate.with_suffix(".py").is_file() or (candidate / "__init__.py").is_file():
+            return ".".join(parts[:n])
+    return target
+
+
+def violations(files, importer_layer=None):
+    found = set()
+    for path in files:
+        module = module_name(path)
+        layer = importer_layer or layer_of(module)
+        for target, line in imports_of(path.read_text(), module, path.name == "__init__.py"):
+            imported = _package_module(target)
+            if imported is None or imported == PACKAGE:  # the root package imports nothing
+                continue
+            other = layer_of(imported)
+            if other not in MAY_IMPORT[layer]:
+                found.add((module, imported, f"{path.relative_to(ROOT)}:{line}"))
+    return found
+
+
+def test_package_imports_go_downwards():
+    files = sorted((ROOT / PACKAGE).rglob("*.py"))
+    found = violations(files)
+    unexpected = sorted(f"{where}: {a} ({layer_of(a)}) imports {b} ({layer_of(b)})"
+                        for a, b, where in found if (a, b) not in ALLOWED_EXCEPTIONS)
+    assert not unexpected, "imports against the layer rule:\n" + "\n".join(unexpected)
+    stale = sorted(ALLOWED_EXCEPTIONS - {(a, b) for a, b, _ in found})
+    assert not stale, f"fixed, remove from ALLOWED_EXCEPTIONS: {stale}"
+
+
+def test_bench_never_imports_the_command_line_modules():
+    files = sorted((ROOT / "bench").glob("*.py"))
+    found = violations(files, importer_layer="bench")
+    unexpected = sorted(f"{where}: imports {b}" for a, b, where in found if (a, b) not in BENCH_EXCEPTIONS)
+    assert not unexpected, "bench scripts importing the CLI:\n" + "\n".join(unexpected)
+    stale = sorted(BENCH_EXCEPTIONS - {(a, b) for a, b, _ in found})
+    assert not stale, f"fixed, remove from BENCH_EXCEPTIONS: {stale}"
+
+
+#: bench scripts that still import the CLI (``from casa_plugin.experiments.stages import build_config,
+#: trainer_argv`` replaces it)
+BENCH_EXCEPTIONS: Set[Tuple[str, str]] = {
+    # the GPU check dry-runs the `casa` commands it will run: it checks the command line itself
+    ("bench.gpu_check", "casa_plugin.cli"),
+    ("bench.iteration_cost", "casa_plugin.cli.train"),
+    ("bench.profile_step", "casa_plugin.cli.train"),
+}
+
+
+def test_the_rule_sees_function_level_and_relative_imports():
+    """The checker itself: an import inside a function and a relative one are found."""
+    source = "from . import sibling\n\n\ndef f():\n    from casa_plugin.cli import main\n"
+    found = set(imports_of(source, "casa_plugin.core.probe"))
+    assert ("casa_plugin.core.sibling", 1) in found and ("casa_plugin.cli", 5) in found
+    assert layer_of(_package_module("casa_plugin.cli.train.build_config")) == "cli"
