@@ -65,8 +65,8 @@ def fscore_curve(row: dict, data: Path, steps: int, every: int, device: str, res
 
     from casa_plugin.experiments.stages import budget_flags
     from casa_plugin.ns.extraction import extract_run_mesh
-    from casa_plugin.core.culling import load_views
-    from casa_plugin.core.evaluation import cull_mesh, scannet_protocol
+    from casa_plugin.evaluation.culling import load_views
+    from casa_plugin.evaluation.protocols import cull_mesh, scannet_protocol
     from casa_plugin.ns.checkpoint import LoadedRun
 
     h = variant_harness(row, data, device, extra=budget_flags(steps))

@@ -94,7 +94,7 @@ def analytic_room_sdf(p: torch.Tensor) -> torch.Tensor:
 
 
 def time_extract(resolution: int, levels: int):
-    from casa_plugin.core.mesh import extract_mesh
+    from casa_plugin.geometry.mesh import extract_mesh
 
     stats = {}
     start = time.time()

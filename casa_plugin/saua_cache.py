@@ -45,6 +45,7 @@ from typing import BinaryIO, Callable, Dict, List, Optional, Sequence, Tuple
 
 import numpy as np
 
+from casa_plugin.dataset.frames import Frame
 from casa_plugin.fileio import (atomic_save_npy, atomic_write, atomic_write_bytes, atomic_write_json,  # noqa: F401
                               remove_stale_temporaries, sha1_file)
 
@@ -170,40 +171,22 @@ def load_rgb(path: Path, shape: Tuple[int, int]) -> np.ndarray:
     return cv2.cvtColor(img, cv2.COLOR_BGR2RGB).astype(np.float32) / 255.0
 
 
-@dataclass
-class Frame:
-    index: int
-    stem: str
-    rgb: Path
-    mono_depth: Path
-    mono_normal: Optional[Path]
-    sensor_depth: Optional[Path]
-    kappa: Optional[Path]
-    K: np.ndarray
-    c2w: np.ndarray
-
-
 def dataset_frames(data_dir: Path, meta: Dict) -> List[Frame]:
-    """The frames of an sdfstudio-layout dataset with the files the pre-computation reads."""
-    frames = []
+    """The dataset's frames (:func:`casa_plugin.dataset.frames.dataset_frames`), refused when the
+    pre-computation cannot use them: two frames sharing an RGB stem (cache files are named by stem),
+    or a frame without the monocular depth that the warps use."""
+    from casa_plugin.dataset.frames import dataset_frames as read_frames
+
+    frames = read_frames(data_dir, meta)
     stems: Dict[str, int] = {}
-    for i, f in enumerate(meta["frames"]):
-        stem = Path(f["rgb_path"]).stem
-        if stem in stems:
-            raise PrecomputeError(f"{data_dir}/meta_data.json: frames {stems[stem]} and {i} share the RGB file "
-                                  f"stem '{stem}'; cache files are named by stem, so stems must be unique")
-        stems[stem] = i
-        if "mono_depth_path" not in f:
-            raise PrecomputeError(f"{data_dir}/meta_data.json: frames[{i}] has no mono_depth_path; U_photo warps "
+    for f in frames:
+        if f.stem in stems:
+            raise PrecomputeError(f"{data_dir}/meta_data.json: frames {stems[f.stem]} and {f.index} share the RGB file "
+                                  f"stem '{f.stem}'; cache files are named by stem, so stems must be unique")
+        stems[f.stem] = f.index
+        if f.mono_depth is None:
+            raise PrecomputeError(f"{data_dir}/meta_data.json: frames[{f.index}] has no mono_depth_path; U_photo warps "
                                   "with the monocular prior depth")
-        frames.append(Frame(
-            index=i, stem=stem, rgb=data_dir / f["rgb_path"], mono_depth=data_dir / f["mono_depth_path"],
-            mono_normal=data_dir / f["mono_normal_path"] if "mono_normal_path" in f else None,
-            sensor_depth=data_dir / f["sensor_depth_path"] if "sensor_depth_path" in f else None,
-            kappa=data_dir / f["kappa_path"] if "kappa_path" in f else None,
-            K=np.asarray(f["intrinsics"], dtype=np.float64)[:3, :3],
-            c2w=np.asarray(f["camtoworld"], dtype=np.float64),
-        ))
     return frames
 
 

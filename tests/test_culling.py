@@ -8,10 +8,11 @@ import numpy as np
 import pytest
 import trimesh
 
-from casa_plugin.core.culling import View, cull_faces, load_views, refuse, vertices_seen
+from casa_plugin.evaluation.culling import cull_faces, load_depth, load_views, refuse, vertices_seen
+from casa_plugin.geometry.camera import View
 from casa_plugin.core.metrics import nearest_distances, sample_surface
-from casa_plugin.core.raster import rasterize, render_depth
-from casa_plugin.core.tsdf import backproject, extract_mesh, tsdf_fuse
+from casa_plugin.geometry.raster import rasterize, render_depth
+from casa_plugin.geometry.tsdf import backproject, extract_mesh, tsdf_fuse
 
 K = np.array([[50.0, 0, 50], [0, 50, 40], [0, 0, 1]])  # 100 x 80 image, camera at the origin looking +z
 
@@ -41,7 +42,7 @@ def view(tmp_path, depth_value=None):
         depth[:, :10] = 0.0  # missing depth on the left columns
         path = tmp_path / "depth.npy"
         np.save(path, depth)
-    return View(cam_to_world=np.eye(4), intrinsics=K, height=80, width=100, depth_path=path)
+    return View(cam_to_world=np.eye(4), K=K, height=80, width=100, depth_path=path)
 
 
 def test_frustum_rule(tmp_path):
@@ -68,7 +69,7 @@ def test_frustum_depth_rule(tmp_path):
     left = tri([-1.85, 0, 2])
     assert vertices_seen(left, [wall], 0.05).any()
     # a vertex counts as seen when ANY view sees it
-    other = View(cam_to_world=np.eye(4), intrinsics=K, height=80, width=100, depth_path=None)
+    other = View(cam_to_world=np.eye(4), K=K, height=80, width=100, depth_path=None)
     assert vertices_seen(v, [wall, other], None)[0]
 
 
@@ -115,7 +116,7 @@ def orbit_views(radius=0.9, height=120, width=160, f=120.0):
     for el in (-0.6, 0.1, 0.8):
         for az in np.linspace(0, 2 * np.pi, 6, endpoint=False):
             eye = radius * np.array([np.cos(az) * np.cos(el), np.sin(az) * np.cos(el), np.sin(el)])
-            views.append(View(cam_to_world=look_at(eye), intrinsics=k, height=height, width=width))
+            views.append(View(cam_to_world=look_at(eye), K=k, height=height, width=width))
     return views
 
 
@@ -160,7 +161,7 @@ def test_load_views_puts_sensor_depth_on_the_metric_gt(tiny_dataset):
     gt = trimesh.load(tiny_dataset / "gt_mesh.ply", process=False)
     gt_pts = sample_surface(np.asarray(gt.vertices), np.asarray(gt.faces), 300_000, 0)
     for vw in views[:3]:
-        pts = backproject(vw.load_depth(), vw.intrinsics, vw.cam_to_world)
+        pts = vw.backproject(load_depth(vw))
         d = nearest_distances(pts, gt_pts)
         assert np.median(d) < 0.01, np.median(d)
 

@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 import trimesh
 
-from casa_plugin.core.evaluation import (FrameError, check_mesh_frame, diagnose_frame, markdown_row,
+from casa_plugin.evaluation.protocols import (FrameError, check_mesh_frame, diagnose_frame, markdown_row,
                                          replica_protocol, scannet_protocol)
 from casa_plugin.core.metrics import (distance_metrics, nearest_distances, normal_consistency,
                                       precision_recall_fscore, sample_surface, sample_surface_with_normals,

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 import torch
 
-from casa_plugin.core.mesh import extract_mesh
+from casa_plugin.geometry.mesh import extract_mesh
 from casa_plugin.core.metrics import nearest_distances
 
 

@@ -49,10 +49,7 @@ MAY_IMPORT: Dict[str, Set[str]] = {
 TOP_LEVEL = {"casa_plugin": "package", "casa_plugin.fileio": "fileio", "casa_plugin.saua_cache": "saua"}
 
 #: (importer, imported) pairs that still break the rule; remove a line when its import is fixed
-ALLOWED_EXCEPTIONS: Set[Tuple[str, str]] = {
-    # culling reads meta_data.json: it leaves core for evaluation/
-    ("casa_plugin.core.culling", "casa_plugin.dataset.validate"),
-}
+ALLOWED_EXCEPTIONS: Set[Tuple[str, str]] = set()
 
 
 def layer_of(module: str) -> Optional[str]:

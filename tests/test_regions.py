@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 import trimesh
 
-from casa_plugin.core import regions as reg
+from casa_plugin.evaluation import regions as reg
 
 
 def box_with_pole():

@@ -4,7 +4,7 @@
     casa eval --mesh mesh.ply --gt gt_mesh.ply --data DATA --protocol replica --cull frustum \\
               --regions thresholds.json --error-map errors/ --output metrics.json
 
-Protocols (details in ``casa_plugin/core/evaluation.py``):
+Protocols (details in ``casa_plugin/evaluation/protocols.py``):
   scannet  mesh vertices, voxel-down-sampled at 0.02 m; Acc, Comp, Prec, Recall, F-score.
   replica  GT oriented-bbox frame, prediction cropped to the GT box x1.05, 200k surface samples
            per mesh (fixed, recorded seed); the five metrics, Chamfer-L1 and normal consistency.
@@ -71,34 +71,14 @@ def add_parser(subparsers) -> None:
 
 
 def load_mesh(path: Path, role: str):
-    import numpy as np
-    import trimesh
-
+    """:func:`casa_plugin.evaluation.meshes.load_mesh`, its refusal as a CasaError."""
     from casa_plugin.cli import CasaError
+    from casa_plugin.evaluation.meshes import MeshFileError, load_mesh as read_mesh
 
-    if not path.is_file():
-        raise CasaError(f"{role} mesh {path} does not exist")
     try:
-        # no force="mesh": that turns a vertices-only PLY (a point cloud) into an empty mesh
-        geom = trimesh.load(path, process=False)
-        if isinstance(geom, trimesh.Scene):
-            geom = geom.dump(concatenate=True) if geom.geometry else trimesh.Trimesh()
-    except Exception as err:  # noqa: BLE001 - any parse failure is the user's file
-        raise CasaError(f"cannot read {role} mesh {path}: {err}") from err
-    vertices = np.asarray(getattr(geom, "vertices", np.zeros((0, 3))), dtype=np.float64)
-    faces = np.asarray(getattr(geom, "faces", np.zeros((0, 3))), dtype=np.int64).reshape(-1, 3)
-    if len(vertices) == 0:
-        raise CasaError(f"{role} mesh {path} has no vertices")
-    if not np.all(np.isfinite(vertices)):
-        raise CasaError(f"{role} mesh {path} has NaN/Inf vertices")
-    if len(faces):
-        if faces.min() < 0 or faces.max() >= len(vertices):
-            raise CasaError(f"{role} mesh {path} has faces indexing missing vertices")
-        # a mesh is its surface: vertices no face uses are not part of it (a point cloud keeps all)
-        from casa_plugin.core.tsdf import remove_unreferenced
-
-        vertices, faces = remove_unreferenced(vertices, faces)
-    return vertices, faces
+        return read_mesh(path, role)
+    except MeshFileError as err:
+        raise CasaError(str(err)) from None
 
 
 def check_parameters(args) -> None:
@@ -121,8 +101,8 @@ def run(args) -> int:
     import numpy as np
 
     from casa_plugin.cli import CasaError
-    from casa_plugin.core import culling
-    from casa_plugin.core.evaluation import (FrameError, check_mesh_frame, cull_mesh, evaluate_meshes,
+    from casa_plugin.evaluation import culling
+    from casa_plugin.evaluation.protocols import (FrameError, check_mesh_frame, cull_mesh, evaluate_meshes,
                                              markdown_row)
 
     check_parameters(args)
@@ -240,7 +220,7 @@ def run(args) -> int:
         result["parts_file"] = str(args.parts)
 
     if args.error_map is not None:
-        from casa_plugin.core.errormap import write_error_map
+        from casa_plugin.evaluation.errormap import write_error_map
         from casa_plugin.core.metrics import nearest_distances
 
         t0 = time.time()

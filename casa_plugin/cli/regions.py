@@ -38,15 +38,18 @@ def run(args) -> int:
     import numpy as np
 
     from casa_plugin.cli import CasaError
-    from casa_plugin.cli.evaluate import load_mesh
-    from casa_plugin.core import regions as reg
+    from casa_plugin.evaluation import regions as reg
+    from casa_plugin.evaluation.meshes import MeshFileError, load_mesh
 
     if getattr(args, "regions_command", None) != "fit":
         raise CasaError("usage: casa regions fit --gt GT [GT ...] --output thresholds.json")
     start = time.time()
     scores, areas, scenes = [], [], []
     for path in args.gt:
-        v, f = load_mesh(path, "GT")
+        try:
+            v, f = load_mesh(path, "GT")
+        except MeshFileError as err:
+            raise CasaError(str(err)) from None
         if len(f) == 0:
             raise CasaError(f"GT mesh {path} has no faces")
         s, a = reg.triangle_scores(v, f)

@@ -22,7 +22,8 @@ from typing import Callable, Dict, List, Optional, Sequence, Tuple
 
 import numpy as np
 
-META_NAME = "meta_data.json"
+from casa_plugin.dataset.validate import META_NAME
+
 PAIRS_NAME = "pairs.txt"
 #: pairs: at most this many source views per reference view, each seeing at least this
 #: fraction of the reference view's sample points

@@ -1,7 +1,7 @@
 """The mesh of a trained run: the zero level set of its SDF over the scene box, in the GT or field frame.
 
 What ``casa extract-mesh``, ``casa demo``, ``casa report sharpness`` and the benchmarks extract:
-block-wise, coarse-to-fine marching cubes (``casa_plugin.core.mesh``, bounded memory at any
+block-wise, coarse-to-fine marching cubes (``casa_plugin.geometry.mesh``, bounded memory at any
 resolution), vertices mapped field frame -> data frame -> metric GT frame with the transforms
 the dataparser recorded (``LoadedRun.field_to_gt``).
 """
@@ -16,8 +16,8 @@ def extract_run_mesh(run, resolution: int, block: int = 64, frame: str = "gt", v
     """Mesh (trimesh.Trimesh) of a loaded run's SDF over its scene box, in ``frame``."""
     import trimesh
 
-    from casa_plugin.core.frames import apply_transform
-    from casa_plugin.core.mesh import extract_mesh
+    from casa_plugin.geometry.frames import apply_transform
+    from casa_plugin.geometry.mesh import extract_mesh
 
     model = run.pipeline.model
     device = str(next(model.parameters()).device)

@@ -26,7 +26,7 @@ observed (w > 0), so unobserved space never makes surface.
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Iterable, Optional, Sequence, Tuple
+from typing import Optional, Sequence, Tuple
 
 import numpy as np
 
@@ -78,15 +78,6 @@ def touched_blocks(depth: np.ndarray, intrinsics: np.ndarray, cam_to_world: np.n
         return np.zeros(0, dtype=np.int64)
     # a point's trunc-cube: the blocks of its corners (and of the points between, if trunc > block)
     return np.unique(_pack(np.concatenate([np.floor((pts + off) / size).astype(np.int64) for off in offsets])))
-
-
-def allocate(depths: Iterable[np.ndarray], intrinsics: Sequence[np.ndarray], cam_to_world: Sequence[np.ndarray],
-             voxel: float, trunc: float, depth_trunc: float, block: int) -> np.ndarray:
-    """Block keys (B,3) whose points may lie within ``trunc`` of a depth sample of some view."""
-    keys = [touched_blocks(d, k, c, voxel, trunc, depth_trunc, block) for d, k, c in zip(depths, intrinsics, cam_to_world)]
-    if not keys:
-        return np.zeros((0, 3), dtype=np.int64)
-    return _unpack(np.unique(np.concatenate(keys)))
 
 
 _BITS = 21  # block coordinates in [-2^20, 2^20): +-10 km at 1 cm voxels and 8-point blocks
@@ -248,7 +239,7 @@ def extract_mesh(volume: TSDFVolume, min_weight: float = 1.0) -> Tuple[np.ndarra
     """
     from skimage import measure
 
-    from casa_plugin.core.mesh import merge_duplicate_vertices
+    from casa_plugin.geometry.mesh import merge_duplicate_vertices
 
     b = volume.block
     keys = volume.keys

@@ -86,7 +86,7 @@ def obb_frame(gt_vertices: np.ndarray) -> Tuple[np.ndarray, np.ndarray]:
 
 def crop_to_box(vertices: np.ndarray, faces: np.ndarray, half_extents: np.ndarray) -> Tuple[np.ndarray, np.ndarray]:
     """Keep vertices with |x_k| <= half_extents_k and the faces whose three vertices are kept."""
-    from casa_plugin.core.tsdf import remove_unreferenced
+    from casa_plugin.geometry.tsdf import remove_unreferenced
 
     inside = np.all(np.abs(vertices) <= half_extents, axis=1)
     kept = faces[inside[faces].all(axis=1)]
@@ -99,7 +99,7 @@ def replica_protocol(pred_vertices: np.ndarray, pred_faces: np.ndarray, gt_verti
                      gt_faces: np.ndarray, threshold: float = 0.05, num_samples: int = 200_000, seed: int = 0,
                      crop_scale: float = 1.05) -> Tuple[Dict, EvalPoints]:
     """Replica protocol on triangle meshes (metres). Returns (metrics incl. chamfer_l1 and nc, points)."""
-    from casa_plugin.core.frames import apply_transform
+    from casa_plugin.geometry.frames import apply_transform
 
     to_obb, extents = obb_frame(gt_vertices)
     p_v = apply_transform(to_obb, pred_vertices)
@@ -173,8 +173,8 @@ def check_mesh_frame(pred_vertices: np.ndarray, gt_vertices: np.ndarray, mesh_fr
         worldtogt: (4,4) normalised -> metric of the dataset (needed for 'normalized').
     Returns (vertices in the GT frame, info dict for the report).
     """
-    from casa_plugin.core.culling import similarity_parts
-    from casa_plugin.core.frames import apply_transform
+    from casa_plugin.evaluation.culling import similarity_parts
+    from casa_plugin.geometry.frames import apply_transform
 
     sigma = similarity_parts(worldtogt)[0] if worldtogt is not None else None
     info = {"declared": mesh_frame, "worldtogt_scale": sigma}
@@ -234,12 +234,12 @@ def markdown_row(name: str, metrics: Dict) -> Tuple[str, str]:
 def cull_mesh(vertices: np.ndarray, faces: np.ndarray, views, mode: str, depth_tolerance: float = 0.05,
               voxel: float = 0.01, trunc: float = 0.03, depth_trunc: float = 5.0,
               render_views=None, interpolation: str = "bilinear") -> Tuple[np.ndarray, np.ndarray, Dict]:
-    """Apply a culling rule ('none', 'frustum', 'frustum-depth', 'refuse'; see ``core.culling``).
+    """Apply a culling rule ('none', 'frustum', 'frustum-depth', 'refuse'; see ``evaluation.culling``).
 
     ``render_views`` (refuse only): the views to render into (e.g. at a finer resolution);
     defaults to ``views``.
     """
-    from casa_plugin.core import culling
+    from casa_plugin.evaluation import culling
 
     if mode == "none":
         return vertices, faces, {"mode": "none"}
@@ -276,7 +276,7 @@ def evaluate_meshes(pred_vertices: np.ndarray, pred_faces: np.ndarray, gt_vertic
     'parts': {'thin': ..., 'other': ...} or None}, or None when neither was asked for. A point belongs to a
     region or part through its nearest GT triangle (predicted points) or its own triangle (GT samples).
     """
-    from casa_plugin.core import regions as reg
+    from casa_plugin.evaluation import regions as reg
 
     if protocol == "scannet":
         metrics, points = scannet_protocol(pred_vertices, gt_vertices, threshold, downsample)

@@ -11,7 +11,7 @@ frame (``load_views``):
   depth (D = 0) do not hide anything (no evidence). A face is removed only if each of its
   vertices is outside or hidden in every view.
 * ``refuse`` (ScanNet protocol, MonoSDF): the mesh's own depth is rendered into every training
-  view (z-buffer, ``core.raster``) and the depths are fused into a TSDF (``core.tsdf``,
+  view (z-buffer, ``geometry.raster``) and the depths are fused into a TSDF (``geometry.tsdf``,
   voxel 0.01 m, truncation 0.03 m, depth truncation 5 m), whose zero level set replaces the
   mesh. Surfaces no camera saw, and the insides of closed parts, disappear; the result is
   re-meshed at the voxel size.
@@ -23,42 +23,25 @@ metric pose is ``[R0 R | worldtogt(c)]`` and metric depth = normalised depth x s
 
 from __future__ import annotations
 
-from dataclasses import dataclass
 from pathlib import Path
 from typing import Dict, List, Optional, Sequence, Tuple
 
 import numpy as np
 
+from casa_plugin.dataset.frames import dataset_frames
+from casa_plugin.dataset.validate import MAX_IMAGE_SIDE, META_NAME, check_prior_header, read_meta
+from casa_plugin.geometry.camera import View
 
-@dataclass
-class View:
-    """One training camera in the metric GT frame.
 
-    cam_to_world (4,4) rigid, OpenCV axes; intrinsics (3,3); height, width in pixels;
-    depth_path: sensor z-depth file (normalised units, multiplied by ``depth_scale`` on load) or None.
-    """
-
-    cam_to_world: np.ndarray
-    intrinsics: np.ndarray
-    height: int
-    width: int
-    depth_path: Optional[Path] = None
-    depth_scale: float = 1.0
-
-    def world_to_camera(self) -> np.ndarray:
-        return np.linalg.inv(self.cam_to_world)
-
-    def load_depth(self) -> np.ndarray:
-        """Metric z-depth (H,W) float32; 0 where missing or non-finite."""
-        from casa_plugin.dataset.validate import check_prior_header
-
-        if self.depth_path is None:
-            raise ValueError("this view has no sensor depth")
-        # header first (file type, float dtype, shape, truncation), then the data, never a pickle
-        check_prior_header(Path(self.depth_path), "sensor_depth_path", (self.height, self.width), "sensor depth")
-        depth = np.load(self.depth_path, allow_pickle=False).astype(np.float32)
-        depth = np.where(np.isfinite(depth), depth, 0.0) * self.depth_scale
-        return depth.astype(np.float32)
+def load_depth(view: View) -> np.ndarray:
+    """A view's sensor z-depth (H,W) float32 in the view's units (file values x ``depth_scale``); 0 where
+    missing or non-finite. The file is checked first (type, float dtype, shape, truncation), never unpickled."""
+    if view.depth_path is None:
+        raise ValueError("this view has no sensor depth")
+    check_prior_header(Path(view.depth_path), "sensor_depth_path", (view.height, view.width), "sensor depth")
+    depth = np.load(view.depth_path, allow_pickle=False).astype(np.float32)
+    depth = np.where(np.isfinite(depth), depth, 0.0) * view.depth_scale
+    return depth.astype(np.float32)
 
 
 def similarity_parts(worldtogt: np.ndarray) -> Tuple[float, np.ndarray, np.ndarray]:
@@ -90,33 +73,21 @@ def load_views(data_dir: Path, scale: float = 1.0, allow_external_paths: bool = 
     image sizes, file headers, paths; ``DataFormatError``, a ValueError). Image sides, scaled,
     are at most ``MAX_IMAGE_SIDE``: they size every buffer of the culling paths.
     """
-    from casa_plugin.dataset.validate import MAX_IMAGE_SIDE, dataset_path, read_meta
-
     data_dir = Path(data_dir)
-    if not (data_dir / "meta_data.json").is_file():
-        raise FileNotFoundError(f"{data_dir / 'meta_data.json'} not found (expected an sdfstudio-layout dataset)")
+    if not (data_dir / META_NAME).is_file():
+        raise FileNotFoundError(f"{data_dir / META_NAME} not found (expected an sdfstudio-layout dataset)")
     meta = read_meta(data_dir, allow_external_paths=allow_external_paths)
     worldtogt = np.asarray(meta.get("worldtogt", np.eye(4)), dtype=np.float64)
     sigma, r0, t0 = similarity_parts(worldtogt)
-    height, width = int(meta["height"]), int(meta["width"])
     views = []
-    for frame in meta["frames"]:
-        c2w = np.asarray(frame["camtoworld"], dtype=np.float64)
-        pose = np.eye(4)
-        pose[:3, :3] = r0 @ c2w[:3, :3]
-        pose[:3, 3] = sigma * (r0 @ c2w[:3, 3]) + t0
-        k = np.asarray(frame["intrinsics"], dtype=np.float64)[:3, :3].copy()
-        h, w = int(frame.get("height", height)), int(frame.get("width", width))
+    for frame in dataset_frames(data_dir, meta):
+        view = frame.view.in_frame(sigma, r0, t0)
         if scale != 1.0:
-            k[:2] *= scale
-            h, w = int(round(h * scale)), int(round(w * scale))
-        if not (0 < h <= MAX_IMAGE_SIDE and 0 < w <= MAX_IMAGE_SIDE):
-            raise ValueError(f"{data_dir / 'meta_data.json'}: rendering {w}x{h} pixels per view exceeds "
+            view = view.scaled(scale)
+        if not (0 < view.height <= MAX_IMAGE_SIDE and 0 < view.width <= MAX_IMAGE_SIDE):
+            raise ValueError(f"{data_dir / META_NAME}: rendering {view.width}x{view.height} pixels per view exceeds "
                              f"{MAX_IMAGE_SIDE} per side (image size x render scale); use a smaller --render-scale")
-        depth = frame.get("sensor_depth_path")
-        depth_path = dataset_path(data_dir, depth, "sensor_depth_path", True) if depth else None
-        views.append(View(cam_to_world=pose, intrinsics=k, height=h, width=w, depth_path=depth_path,
-                          depth_scale=sigma))
+        views.append(view)
     return views, worldtogt
 
 
@@ -129,20 +100,14 @@ def vertices_seen(vertices: np.ndarray, views: Sequence[View], depth_tolerance: 
     vertices = np.asarray(vertices, dtype=np.float64)
     seen = np.zeros(len(vertices), dtype=bool)
     for view in views:
-        w2c = view.world_to_camera()
-        k = view.intrinsics
-        depth = view.load_depth() if depth_tolerance is not None else None
+        depth = load_depth(view) if depth_tolerance is not None else None
         for s in range(0, len(vertices), chunk):
             todo = np.nonzero(~seen[s:s + chunk])[0] + s
             if len(todo) == 0:
                 continue
-            cam = vertices[todo] @ w2c[:3, :3].T + w2c[:3, 3]
-            z = cam[:, 2]
-            front = z > 0
-            zs = np.where(front, z, 1.0)
-            u = (k[0, 0] * cam[:, 0] + k[0, 1] * cam[:, 1]) / zs + k[0, 2]
-            v = k[1, 1] * cam[:, 1] / zs + k[1, 2]
-            ok = front & (u >= 0) & (u <= view.width) & (v >= 0) & (v <= view.height)
+            uv, z = view.project(vertices[todo])
+            ok = view.sees(uv, z)
+            u, v = np.where(ok, uv[:, 0], 0.0), np.where(ok, uv[:, 1], 0.0)
             if depth is not None:
                 dh, dw = depth.shape
                 # depth may have another resolution than the (scaled) view
@@ -161,7 +126,7 @@ def cull_faces(vertices: np.ndarray, faces: np.ndarray, views: Sequence[View],
     Returns (vertices, faces, stats) with unreferenced vertices dropped; stats has the counts
     before/after.
     """
-    from casa_plugin.core.tsdf import remove_unreferenced
+    from casa_plugin.geometry.tsdf import remove_unreferenced
 
     seen = vertices_seen(vertices, views, depth_tolerance)
     keep = seen[faces].any(axis=1)
@@ -179,11 +144,11 @@ def refuse(vertices: np.ndarray, faces: np.ndarray, views: Sequence[View], voxel
 
     Returns (vertices, faces, stats) of the fused mesh, metric frame.
     """
-    from casa_plugin.core.raster import render_depth
-    from casa_plugin.core.tsdf import extract_mesh, tsdf_fuse
+    from casa_plugin.geometry.raster import render_depth
+    from casa_plugin.geometry.tsdf import extract_mesh, tsdf_fuse
 
-    depths = [render_depth(vertices, faces, v.world_to_camera(), v.intrinsics, v.height, v.width) for v in views]
-    volume = tsdf_fuse(depths, [v.intrinsics for v in views], [v.cam_to_world for v in views], voxel=voxel,
+    depths = [render_depth(vertices, faces, v.world_to_camera(), v.K, v.height, v.width) for v in views]
+    volume = tsdf_fuse(depths, [v.K for v in views], [v.cam_to_world for v in views], voxel=voxel,
                        trunc=trunc, depth_trunc=depth_trunc, interpolation=interpolation)
     new_v, new_f = extract_mesh(volume)
     stats = {"faces_before": int(len(faces)), "faces_after": int(len(new_f)),

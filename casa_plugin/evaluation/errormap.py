@@ -56,7 +56,7 @@ def render_faces(vertices: np.ndarray, faces: np.ndarray, face_rgb: np.ndarray, 
     The longer image side has ``size`` pixels; shading = 0.55 + 0.45 |n . view|.
     """
     from casa_plugin.core.metrics import face_normals
-    from casa_plugin.core.raster import rasterize
+    from casa_plugin.geometry.raster import rasterize
 
     basis = view_basis(view)
     v = np.asarray(vertices, dtype=np.float64)
@@ -126,7 +126,7 @@ def write_error_map(out_dir: Path, vertices: np.ndarray, faces: np.ndarray, dist
     plt.close(fig)
     paths["png"] = str(png)
     if face_labels is not None:
-        from casa_plugin.core.regions import REGION_NAMES
+        from casa_plugin.evaluation.regions import REGION_NAMES
 
         colours = REGION_COLOURS[np.asarray(face_labels, dtype=np.int64)]
         fig, axes = plt.subplots(1, 2, figsize=(13, 6), constrained_layout=True)
