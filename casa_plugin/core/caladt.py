@@ -7,7 +7,7 @@ Pure functions on tensors (no nerfstudio):
 * :func:`curvature_proxy`     |H_est(x)| = 1/(2 delta) sum_i || n(x) - n(x + delta t_i) ||;
 * :func:`xi_from_curvature`   xi(x) = tanh(|H_est(x)| R);
 * :func:`sharpness_modulation` Psi_H = 1 + g(tau) lambda_H xi^alpha_H   (Eq. adaptive_s: s = s_base Psi_H);
-* :class:`XiLattice`          a lazily filled sparse lattice of exact xi values, looked up trilinearly
+* :class:`XiLattice`          a lazily filled lattice of exact xi values, looked up trilinearly
                               (the amortised evaluation of the per-sample xi(x)).
 """
 
@@ -82,15 +82,18 @@ _CORNERS = torch.tensor([[i, j, k] for i in (0, 1) for j in (0, 1) for k in (0, 
 
 
 class XiLattice:
-    """xi(x) from a sparse lattice of exact values, filled lazily, looked up trilinearly.
+    """xi(x) from a lattice of exact values, filled lazily, looked up trilinearly.
 
     The lattice spans ``[lo, hi]^3`` with ``resolution`` cells per axis (spacing h = (hi - lo) / resolution).
-    A lookup at points x finds the 8 corners of each point's cell; corners not yet in the lattice are
+    A lookup at points x finds the 8 corners of each point's cell; corners not yet filled are
     computed EXACTLY (``xi_exact`` at the corner positions: the paper's |H_est| and tanh) and kept;
     xi(x) = sum_c w_c(x) xi_c with the trilinear weights w_c. Only corners that near-surface samples
-    touch are ever stored (sorted int64 keys + values: sparse). The values are refreshed by clearing
-    the lattice every ``refresh_every`` steps (:meth:`begin_step`): xi is a stop-gradient quantity that
-    changes slowly, so an exact value is reused by every sample near that corner until the next refresh.
+    touch are ever computed; they are stored in a dense array of (resolution + 1)^3 values with a
+    "filled" mask (5 bytes per corner: 1.4 MB at the default 64^3, 85 MB at 256^3), so a lookup is
+    plain indexing, with no sort or search over the stored corners. The values are refreshed by
+    clearing the mask every ``refresh_every`` steps (:meth:`begin_step`): xi is a stop-gradient
+    quantity that changes slowly, so an exact value is reused by every sample near that corner until
+    the next refresh.
 
     Nothing here is persistent: after a checkpoint load the lattice starts empty and is recomputed
     from the loaded field, which is what a refresh does anyway.
@@ -106,16 +109,18 @@ class XiLattice:
             raise ValueError(f"resolution and refresh_every must be >= 1, got {resolution}, {refresh_every}")
         self.lo, self.hi, self.resolution, self.refresh_every = float(lo), float(hi), int(resolution), int(refresh_every)
         self.spacing = (self.hi - self.lo) / self.resolution
-        self.clear()
+        self.values: Optional[Tensor] = None  # ((resolution + 1)^3,) allocated on the first lookup's device
+        self.filled: Optional[Tensor] = None  # same shape, bool
         self.epoch: Optional[int] = None
         self.exact_evaluations = 0  # corners computed exactly since construction (diagnostics, benchmarks)
 
     def clear(self) -> None:
-        self.keys = torch.zeros(0, dtype=torch.long)
-        self.values = torch.zeros(0)
+        if self.filled is not None:
+            self.filled.zero_()
 
     def __len__(self) -> int:
-        return int(self.keys.numel())
+        """Corners filled now."""
+        return 0 if self.filled is None else int(self.filled.sum())
 
     def begin_step(self, step: int) -> None:
         """Clear the lattice when ``step`` enters a new refresh period (every ``refresh_every`` steps)."""
@@ -124,10 +129,10 @@ class XiLattice:
             self.clear()
         self.epoch = epoch
 
-    def corner_positions(self, keys: Tensor) -> Tensor:
+    def corner_positions(self, ids: Tensor) -> Tensor:
         """(K,) linear corner ids -> (K, 3) positions."""
         n = self.resolution + 1
-        idx = torch.stack([keys // (n * n), (keys // n) % n, keys % n], dim=-1)
+        idx = torch.stack([ids // (n * n), (ids // n) % n, ids % n], dim=-1)
         return self.lo + idx.to(torch.float32) * self.spacing
 
     def lookup(self, points: Tensor, xi_exact: Callable[[Tensor], Tensor]) -> Tensor:
@@ -135,29 +140,23 @@ class XiLattice:
         if points.shape[0] == 0:
             return points.new_zeros(0)
         device = points.device
-        if self.keys.device != device:
-            self.keys, self.values = self.keys.to(device), self.values.to(device)
         n = self.resolution + 1
+        if self.values is None or self.values.device != device:
+            self.values = torch.zeros(n ** 3, dtype=torch.float32, device=device)
+            self.filled = torch.zeros(n ** 3, dtype=torch.bool, device=device)
         g = ((points - self.lo) / self.spacing).clamp(0.0, self.resolution * (1.0 - 1e-6))
         base = g.floor()
         frac = g - base
         corners = base.long()[:, None, :] + _CORNERS.to(device)[None]  # (M, 8, 3)
         ids = (corners[..., 0] * n + corners[..., 1]) * n + corners[..., 2]  # (M, 8)
-        uniq, inverse = torch.unique(ids, return_inverse=True)
-        pos = torch.searchsorted(self.keys, uniq).clamp(max=max(len(self) - 1, 0))
-        found = self.keys[pos] == uniq if len(self) else torch.zeros_like(uniq, dtype=torch.bool)
-        vals = torch.zeros(uniq.shape, dtype=points.dtype, device=device)
-        if bool(found.any()):
-            vals[found] = self.values[pos[found]].to(points.dtype)
-        missing = uniq[~found]
+        missing = ids[~self.filled[ids]]
         if missing.numel():
-            new = xi_exact(self.corner_positions(missing).to(points.dtype)).reshape(-1).to(points.dtype)
-            vals[~found] = new
+            missing = torch.unique(missing)
+            new = xi_exact(self.corner_positions(missing).to(points.dtype)).reshape(-1)
+            self.values[missing] = new.to(self.values.dtype)
+            self.filled[missing] = True
             self.exact_evaluations += int(missing.numel())
-            keys = torch.cat([self.keys, missing])
-            order = torch.argsort(keys)
-            self.keys, self.values = keys[order], torch.cat([self.values.to(new.dtype), new])[order]
-        v = vals[inverse]  # (M, 8)
+        v = self.values[ids].to(points.dtype)  # (M, 8)
         w = torch.where(_CORNERS.to(device)[None].bool(), frac[:, None, :], 1.0 - frac[:, None, :]).prod(dim=-1)
         return (w * v).sum(dim=-1)
 
