@@ -54,7 +54,7 @@ def bench_u_photo(data: Path, threads, plane_images: int, device: str):
 
     from casa_plugin.core.photometric import photometric_uncertainty
     from casa_plugin.ns.data import read_meta, read_pairs
-    from casa_plugin.saua_cache import dataset_frames, load_view
+    from casa_plugin.saua.inputs import dataset_frames, load_view
 
     meta = read_meta(data)
     pairs = read_pairs(data, meta)
@@ -95,7 +95,7 @@ def bench_precompute_run(data: Path, threads, device: str):
 
     import torch
 
-    from casa_plugin.saua_cache import PrecomputeOptions, precompute
+    from casa_plugin.saua.stages import PrecomputeOptions, precompute
 
     out = {}
     for t in threads:

@@ -42,7 +42,8 @@ def main() -> int:
     import torch
 
     from casa_plugin.core.saua import fuse_uncertainty, matched_lambda_base, prior_mass
-    from casa_plugin.saua_cache import dataset_cache, load_rgb
+    from casa_plugin.saua.cache import dataset_cache
+    from casa_plugin.saua.inputs import load_rgb
 
     meta = json.loads((args.data / "meta_data.json").read_text())
     kinds = np.array([p["kind"] == "thin" for p in meta["casa_synth"]["primitives"]])

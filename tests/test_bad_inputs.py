@@ -320,7 +320,7 @@ def test_external_paths_opt_in_is_recorded(scene, tmp_path, capsys):
 # ----------------------------------------------------------------------------- 3. SAUA cache vs cameras
 @pytest.fixture(scope="module")
 def cached_scene(tiny_dataset, tmp_path_factory) -> Path:
-    from casa_plugin.saua_cache import PrecomputeOptions, precompute
+    from casa_plugin.saua.stages import PrecomputeOptions, precompute
 
     root = tmp_path_factory.mktemp("saua") / "my scene"  # a space: the suggested command must quote it
     shutil.copytree(tiny_dataset, root)
@@ -379,7 +379,7 @@ CACHE_CASES = [
 def test_stale_cache_is_refused_at_datamanager_setup(case, cached_scene, tmp_path):
     from casa_plugin.ns.data import CasaDataParserConfig
     from casa_plugin.ns.uncertainty import CasaUncertaintyDataManagerConfig
-    from casa_plugin.saua_cache import UncertaintyCacheError
+    from casa_plugin.saua.cache import UncertaintyCacheError
 
     data = tmp_path / "my scene"
     shutil.copytree(cached_scene, data)
@@ -395,7 +395,7 @@ def test_stale_cache_is_refused_at_datamanager_setup(case, cached_scene, tmp_pat
 
 
 def test_unchanged_cache_still_loads(cached_scene):
-    from casa_plugin.saua_cache import dataset_cache
+    from casa_plugin.saua.cache import dataset_cache
 
     cache, rgbs = dataset_cache(cached_scene)
     assert cache.u_sem.shape == (10, 48, 64) and len(rgbs) == 10

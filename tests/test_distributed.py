@@ -58,7 +58,7 @@ def _worker(local_rank, world_size, dist_url, config, probe_dir, data_dir):
     import torch.distributed as dist
     from torch.nn.parallel import DistributedDataParallel as DDP
 
-    import casa_plugin.saua_cache as saua_cache
+    import casa_plugin.saua.cache as saua_cache
     from nerfstudio.engine.callbacks import TrainingCallback, TrainingCallbackLocation
     from nerfstudio.scripts.train import _set_random_seed
     from nerfstudio.utils import comms
@@ -267,7 +267,7 @@ def test_ranks_agree_on_tau_and_the_gate_at_every_step(ddp_run):
 
 @pytest.mark.slow
 def test_ranks_hold_the_same_cached_saua_maps(ddp_run, tiny_with_caches):
-    from casa_plugin.saua_cache import read_manifest
+    from casa_plugin.saua.cache import read_manifest
 
     proc, records, _ = ddp_run
     assert proc.returncode == 0, _tail(proc)

@@ -46,7 +46,7 @@ MAY_IMPORT: Dict[str, Set[str]] = {
               "experiments", "package"},
 }
 #: modules outside a layer folder -> their layer
-TOP_LEVEL = {"casa_plugin": "package", "casa_plugin.fileio": "fileio", "casa_plugin.saua_cache": "saua"}
+TOP_LEVEL = {"casa_plugin": "package", "casa_plugin.fileio": "fileio"}
 
 #: (importer, imported) pairs that still break the rule; remove a line when its import is fixed
 ALLOWED_EXCEPTIONS: Set[Tuple[str, str]] = set()
@@ -87,7 +87,7 @@ def imports_of(source: str, module: str, is_package: bool = False) -> Iterator[T
             else:
                 target = node.module or ""
             yield target, node.lineno
-            for alias in node.names:  # `from casa_plugin import saua_cache` imports a module
+            for alias in node.names:  # `from casa_plugin import fileio` imports a module
                 yield f"{target}.{alias.name}", node.lineno
 
 
@@ -137,13 +137,10 @@ def test_bench_never_imports_the_command_line_modules():
     assert not stale, f"fixed, remove from BENCH_EXCEPTIONS: {stale}"
 
 
-#: bench scripts that still import the CLI (``from casa_plugin.experiments.stages import build_config,
-#: trainer_argv`` replaces it)
+#: bench scripts that still import the CLI's modules (the train stage is ``casa_plugin.experiments.stages``)
 BENCH_EXCEPTIONS: Set[Tuple[str, str]] = {
     # the GPU check dry-runs the `casa` commands it will run: it checks the command line itself
     ("bench.gpu_check", "casa_plugin.cli"),
-    ("bench.iteration_cost", "casa_plugin.cli.train"),
-    ("bench.profile_step", "casa_plugin.cli.train"),
 }
 
 

@@ -34,7 +34,7 @@ def legacy(tmp_path) -> Path:
 
 
 def test_legacy_cache_loads_with_its_maps(legacy):
-    from casa_plugin.saua_cache import dataset_cache
+    from casa_plugin.saua.cache import dataset_cache
 
     cache, rgbs = dataset_cache(legacy / "scene")  # checks versions, cameras, fingerprints, sha1 of the maps
     assert cache.u_sem.shape == cache.u_photo.shape == (4, 24, 32)
@@ -44,6 +44,21 @@ def test_legacy_cache_loads_with_its_maps(legacy):
             stored = np.load(folder / f"{rgb.stem}_{key}.npy", allow_pickle=False)
             np.testing.assert_array_equal(getattr(cache, key)[i], stored)
     assert cache.manifest["kappa_0"] > 0
+
+
+def test_legacy_cache_is_current_for_precompute(legacy):
+    """Re-running the pre-computation with the recorded options recomputes no map: today's cache keys
+    (parameters, input fingerprints, cameras, source views) are those the legacy cache recorded."""
+    from casa_plugin.saua import PrecomputeOptions, precompute
+
+    folder = legacy / "scene" / "casa_uncertainty"
+    before = {p.name: p.read_bytes() for p in folder.glob("*.npy")}
+    lines = []
+    manifest = precompute(legacy / "scene", PrecomputeOptions(kappa="synthetic", source_views=2, device="cpu"),
+                          log=lines.append)
+    assert lines[-1].startswith("done: 4 images (0 computed, 4 cached)"), lines
+    assert {p.name: p.read_bytes() for p in folder.glob("*.npy")} == before
+    assert manifest["complete"]
 
 
 def test_legacy_run_loads_every_parameter(legacy):

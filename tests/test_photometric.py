@@ -206,7 +206,7 @@ def test_u_photo_on_synthetic_scene_tracks_the_prior_error(tiny_dataset):
     import cv2
 
     from casa_plugin.ns.data import read_meta, read_pairs
-    from casa_plugin.saua_cache import dataset_frames, load_view
+    from casa_plugin.saua.inputs import dataset_frames, load_view
 
     meta = read_meta(tiny_dataset)
     pairs = read_pairs(tiny_dataset, meta)

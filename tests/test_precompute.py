@@ -1,4 +1,4 @@
-"""`casa precompute` (casa_plugin.saua_cache): outputs, manifest, resume, atomicity, validation."""
+"""`casa precompute` (casa_plugin.saua): outputs, manifest, resume, atomicity, validation."""
 
 from __future__ import annotations
 
@@ -10,8 +10,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from casa_plugin import saua_cache as sc
-from casa_plugin.saua_cache import (
+from casa_plugin import fileio
+from casa_plugin.saua import stages as sp
+from casa_plugin.saua import (
+    CACHE_VERSION,
     PrecomputeError,
     PrecomputeOptions,
     UncertaintyCacheError,
@@ -55,7 +57,7 @@ def test_outputs_and_manifest(data):
     meta = meta_of(data)
     kappas = [np.load(data / f["kappa_path"]) for f in meta["frames"]]
     assert manifest["kappa_0"] == pytest.approx(float(np.median(np.concatenate([k.ravel() for k in kappas]))))
-    assert manifest["complete"] and manifest["version"] == sc.CACHE_VERSION and manifest["num_images"] == 10
+    assert manifest["complete"] and manifest["version"] == CACHE_VERSION and manifest["num_images"] == 10
     assert {"casa_sdf", "torch", "numpy"} <= set(manifest["versions"])
     assert manifest["parameters"]["warp"] == "depth" and manifest["parameters"]["source_views"] == 8
     for i, (f, entry) in enumerate(zip(meta["frames"], manifest["images"])):
@@ -70,7 +72,7 @@ def test_outputs_and_manifest(data):
         assert {"rgb", "mono_depth", "mono_normal", "sensor_depth", "kappa"} <= set(entry["inputs"])
         fp = entry["inputs"]["mono_depth"]
         assert fp["size"] == (data / f["mono_depth_path"]).stat().st_size and len(fp["sha1"]) == 40
-        assert entry["outputs"]["u_photo"]["sha1"] == sc.sha1_file(cache / f"{stem}_u_photo.npy")
+        assert entry["outputs"]["u_photo"]["sha1"] == fileio.sha1_file(cache / f"{stem}_u_photo.npy")
         assert entry["depth_alignment"]["reference"] == "sensor_depth"
     # sources come from pairs.txt
     assert manifest["images"][0]["sources"] == [8, 5, 9, 7, 2]
@@ -87,7 +89,7 @@ def test_resume_after_interruption_and_force(data, monkeypatch):
     run(reference)
 
     calls = {"n": 0}
-    real = sc.compute_u_photo
+    real = sp.compute_u_photo
 
     def interrupted(*args, **kwargs):
         calls["n"] += 1
@@ -95,7 +97,7 @@ def test_resume_after_interruption_and_force(data, monkeypatch):
             raise KeyboardInterrupt  # Ctrl-C in the middle of image 4
         return real(*args, **kwargs)
 
-    monkeypatch.setattr(sc, "compute_u_photo", interrupted)
+    monkeypatch.setattr(sp, "compute_u_photo", interrupted)
     with pytest.raises(KeyboardInterrupt):
         run(data)
     cache = data / "casa_uncertainty"
@@ -109,7 +111,7 @@ def test_resume_after_interruption_and_force(data, monkeypatch):
     with pytest.raises(UncertaintyCacheError, match=r"incomplete.*casa precompute --data"):
         load(data)
 
-    monkeypatch.setattr(sc, "compute_u_photo", real)
+    monkeypatch.setattr(sp, "compute_u_photo", real)
     _, lines = run(data)
     assert sum("cached" in line for line in lines if line.startswith("[")) == 3
     assert sum("U_photo in" in line for line in lines) == 7
@@ -131,14 +133,14 @@ def test_atomic_writes(tmp_path, monkeypatch):
 
     monkeypatch.setattr(os, "replace", crash)
     with pytest.raises(OSError):
-        sc.atomic_save_npy(target, np.zeros(3, dtype=np.float32))
+        fileio.atomic_save_npy(target, np.zeros(3, dtype=np.float32))
     assert list(tmp_path.iterdir()) == []  # neither the target nor the temporary
     monkeypatch.setattr(os, "replace", real_replace)
-    rec = sc.atomic_save_npy(target, np.arange(3, dtype=np.float32))
+    rec = fileio.atomic_save_npy(target, np.arange(3, dtype=np.float32))
     assert rec["size"] == target.stat().st_size and np.array_equal(np.load(target), [0, 1, 2])
     # leftovers of a killed run are removed at the next start
     (tmp_path / ".y_u_sem.npy.tmp-999").write_bytes(b"partial")
-    assert sc.remove_stale_temporaries(tmp_path) == 1 and not list(tmp_path.glob(".*"))
+    assert fileio.remove_stale_temporaries(tmp_path) == 1 and not list(tmp_path.glob(".*"))
 
 
 def test_stale_inputs_and_corrupt_outputs(data):
@@ -269,7 +271,7 @@ def test_angmf_kappa_with_a_fake_checkpoint(data, tmp_path):
     m, lines = run(data, kappa="angmf", angmf_checkpoint=ckpt, angmf_input_size=(64, 96))
     kappa0 = np.load(data / "casa_uncertainty" / "000000_rgb_kappa_angmf.npy")
     assert kappa0.shape == (48, 64) and kappa0.dtype == np.float32 and kappa0.min() > 0.01
-    assert m["parameters"]["kappa"] == "angmf" and m["kappa_source"]["files"][0]["sha1"] == sc.sha1_file(ckpt)
+    assert m["parameters"]["kappa"] == "angmf" and m["kappa_source"]["files"][0]["sha1"] == fileio.sha1_file(ckpt)
     assert sum(line.startswith("AngMF [") for line in lines) == 10
     _, lines = run(data, kappa="angmf", angmf_checkpoint=ckpt, angmf_input_size=(64, 96))
     assert not any(line.startswith("AngMF [") for line in lines)  # cached

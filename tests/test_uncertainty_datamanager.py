@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 import torch
 
-from casa_plugin.saua_cache import PrecomputeOptions, UncertaintyCacheError, precompute
+from casa_plugin.saua import PrecomputeOptions, UncertaintyCacheError, precompute
 
 
 @pytest.fixture(scope="module")

@@ -33,6 +33,10 @@ kappa sources:
 
 
 def add_parser(subparsers) -> argparse.ArgumentParser:
+    from casa_plugin.saua.kappa import KAPPA_SOURCES
+    from casa_plugin.saua.stages import PrecomputeOptions
+
+    d = PrecomputeOptions()  # every default is the options dataclass's
     p = subparsers.add_parser(
         "precompute",
         help="pre-compute the SAUA uncertainty maps U_sem and U_photo of a dataset",
@@ -40,24 +44,24 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
     p.add_argument("--data", required=True, type=Path, metavar="DIR", help="dataset root (folder of meta_data.json)")
-    p.add_argument("--kappa", choices=["angmf", "dir", "synthetic"], default="synthetic",
-                   help="where kappa comes from (default: synthetic, i.e. the dataset's kappa_path)")
+    p.add_argument("--kappa", choices=KAPPA_SOURCES, default=d.kappa,
+                   help="where kappa comes from (default: %(default)s; synthetic = the dataset's kappa_path)")
     p.add_argument("--angmf-checkpoint", type=Path, default=None, metavar="PATH",
                    help="AngMF checkpoint scannet.pt (BatchNorm) or nyu.pt (GroupNorm), for --kappa angmf")
-    p.add_argument("--angmf-input-size", type=int, nargs=2, default=(480, 640), metavar=("H", "W"),
-                   help="AngMF network input size, multiples of 32 (default: 480 640, both official checkpoints)")
+    p.add_argument("--angmf-input-size", type=int, nargs=2, default=d.angmf_input_size, metavar=("H", "W"),
+                   help="AngMF network input size, multiples of 32 (default: %(default)s, both official checkpoints)")
     p.add_argument("--kappa-dir", type=Path, default=None, metavar="D",
                    help="folder with <rgb-stem>_kappa.npy per image, for --kappa dir")
-    p.add_argument("--source-views", type=int, default=8, metavar="K",
+    p.add_argument("--source-views", type=int, default=d.source_views, metavar="K",
                    help="source views per image: the first K of meta_data.json's pairs, else the K most "
-                        "co-visible views (default: 8)")
-    p.add_argument("--warp", choices=["depth", "plane"], default="depth",
+                        "co-visible views (default: %(default)s)")
+    p.add_argument("--warp", choices=["depth", "plane"], default=d.warp,
                    help="depth: per-pixel reprojection of the prior depth; plane: per-patch homography from the "
-                        "prior depth and normal (slower) (default: depth)")
-    p.add_argument("--occlusion-tolerance", type=float, default=None, metavar="T",
+                        "prior depth and normal (slower) (default: %(default)s)")
+    p.add_argument("--occlusion-tolerance", type=float, default=d.occlusion_tolerance, metavar="T",
                    help="a warped point is occluded when its source z-depth exceeds (1+T) x the source's prior "
                         "depth (default: 0.1, casa_plugin.core.photometric.OCCLUSION_TOLERANCE)")
-    p.add_argument("--device", default="auto", help="cpu, cuda, cuda:N or auto (default: auto = cuda if present)")
+    p.add_argument("--device", default=d.device, help="cpu, cuda, cuda:N or auto (default: %(default)s; auto = cuda if present)")
     p.add_argument("--threads", type=int, default=0, metavar="N",
                    help="CPU threads for torch (default: 0 = torch's default; on a busy shared machine 1 is often "
                         "faster than 2, see README)")
@@ -72,7 +76,8 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
 
 def run(args: argparse.Namespace) -> int:
     from casa_plugin.cli import CasaError
-    from casa_plugin.saua_cache import PrecomputeError, PrecomputeOptions, precompute
+    from casa_plugin.saua.inputs import PrecomputeError
+    from casa_plugin.saua.stages import PrecomputeOptions, precompute
 
     if args.threads < 0:
         raise CasaError(f"--threads must be >= 0, got {args.threads}")

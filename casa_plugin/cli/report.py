@@ -65,7 +65,7 @@ def _common(p: argparse.ArgumentParser) -> None:
 def _load_cache(args):
     from casa_plugin.cli import CasaError
     from casa_plugin.ns.data import DataFormatError
-    from casa_plugin.saua_cache import UncertaintyCacheError, dataset_cache
+    from casa_plugin.saua.cache import UncertaintyCacheError, dataset_cache
 
     try:
         return dataset_cache(args.data, args.uncertainty_dir)
@@ -93,7 +93,7 @@ def run_uncertainty(args: argparse.Namespace) -> int:
 
     from casa_plugin.cli import CasaError
     from casa_plugin.core.saua import fuse_uncertainty
-    from casa_plugin.saua_cache import load_rgb
+    from casa_plugin.saua.inputs import load_rgb
 
     cache, rgbs = _load_cache(args)
     if not 0 <= args.image < len(rgbs):

@@ -22,7 +22,6 @@ from __future__ import annotations
 
 import argparse
 from pathlib import Path
-from typing import List, Optional
 
 from casa_plugin.experiments.stages import METHODS, build_config, trainer_argv  # noqa: F401 (bench scripts)
 

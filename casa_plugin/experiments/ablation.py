@@ -105,7 +105,7 @@ def _run(cmd: List[str], log: Path) -> int:
 def ensure_uncertainty(data: Path, log: Path) -> None:
     """SAUA rows need the caches; for datasets with simulated kappa (casa synth) make them here."""
     from casa_plugin.dataset.validate import read_meta
-    from casa_plugin.saua_cache import MANIFEST_NAME, default_cache_dir
+    from casa_plugin.saua.cache import MANIFEST_NAME, default_cache_dir
 
     if (default_cache_dir(data) / MANIFEST_NAME).is_file():
         return

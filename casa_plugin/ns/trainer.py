@@ -143,7 +143,7 @@ class CasaTrainer(Trainer):
     # ------------------------------------------------------------------ setup
     def setup(self, test_mode="val") -> None:
         from casa_plugin.dataset.validate import DataFormatError
-        from casa_plugin.saua_cache import UncertaintyCacheError
+        from casa_plugin.saua.cache import UncertaintyCacheError
 
         try:
             super().setup(test_mode=test_mode)

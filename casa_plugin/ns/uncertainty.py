@@ -61,7 +61,7 @@ class CasaUncertaintyDataManager(CasaDataManager):
 
     # ------------------------------------------------------------------ loading
     def _load_maps(self) -> None:
-        from casa_plugin.saua_cache import UncertaintyCacheError, load_uncertainty_cache
+        from casa_plugin.saua.cache import UncertaintyCacheError, load_uncertainty_cache
 
         outputs = self.train_dataparser_outputs
         data_dir = Path(self.config.dataparser.data)
