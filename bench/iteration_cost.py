@@ -1,6 +1,7 @@
 """Seconds per iteration and peak memory of casa-monosdf: the baseline of every overhead goal.
 
     .venv/bin/python bench/iteration_cost.py [--data DIR] [--iters 10] [--warmup 3] [--device cpu|cuda]
+    .venv/bin/python bench/iteration_cost.py --baseline-rev REV [--configs cpu] [--iters 20]
 
 Configurations (each in its own subprocess, so peak memory is its own):
   cpu            the `cpu` recipe (configs/cpu.toml) as is
@@ -11,6 +12,14 @@ same step as nerfstudio's trainer (casa_plugin.ns.harness), and peak memory: CUD
 max_memory_allocated on a GPU; on CPU the growth of the process's peak RSS over its RSS
 after setup (what training adds on top of the loaded libraries and data).
 Without --data, the `room` synthetic scene (seed 0) is generated into a temporary folder.
+
+--baseline-rev REV compares the working tree with git revision REV in ONE run: REV is checked
+out into a temporary `git worktree` (removed afterwards), one worker process per tree builds
+the same configuration (each imports `casa_plugin` from its own tree), and the parent steps
+them in turn, the same seeded step on both, alternating which goes first, so that the load of
+a shared machine falls on both alike. Reported per tree: median s/it and samples per second
+(rays x (uniform + importance samples) per step / s per step); the last line is
+`speedup=X`, the working tree's samples per second over REV's.
 """
 
 from __future__ import annotations
@@ -37,17 +46,39 @@ CONFIGS = {
 }
 
 
+def _stages():
+    """The package's config builders (``trainer_argv``, ``build_config``) of the imported tree."""
+    import importlib
+
+    try:
+        return importlib.import_module("casa_plugin.experiments.stages")
+    except ImportError:  # a baseline revision from before the experiments layer kept them in the CLI module
+        return importlib.import_module("casa_plugin.cli.train")
+
+
+def build_harness(name: str, data: str, device: str):
+    """(config, harness) of configuration ``name`` on ``data``, seeded 0."""
+    from casa_plugin.ns.harness import Harness
+
+    stages = _stages()
+    recipe, flags = CONFIGS[name]
+    argv = stages.trainer_argv("casa-monosdf", recipe, Path(data), Path(tempfile.mkdtemp()), "bench", "run",
+                               flags + ["--machine.device-type", device])
+    config = stages.build_config("casa-monosdf", argv)
+    return config, Harness(config, device=device, seed=0)
+
+
+def samples_per_step(config) -> int:
+    """Ray samples the field renders per training step: rays x (uniform + importance samples)."""
+    model = config.pipeline.model
+    return config.pipeline.datamanager.train_num_rays_per_batch * (model.num_samples + model.num_samples_importance)
+
+
 def measure(name: str, data: str, iters: int, warmup: int, device: str) -> dict:
     import torch
 
-    from casa_plugin.cli.train import build_config, trainer_argv
-    from casa_plugin.ns.harness import Harness
-
     recipe, flags = CONFIGS[name]
-    argv = trainer_argv("casa-monosdf", recipe, Path(data), Path(tempfile.mkdtemp()), "bench", "run",
-                        flags + ["--machine.device-type", device])
-    config = build_config("casa-monosdf", argv)
-    harness = Harness(config, device=device, seed=0)
+    config, harness = build_harness(name, data, device)
     rss_setup = rss_mb()
     if device == "cuda":
         torch.cuda.reset_peak_memory_stats()
@@ -71,6 +102,92 @@ def measure(name: str, data: str, iters: int, warmup: int, device: str) -> dict:
     return result
 
 
+def worker(name: str, data: str, device: str) -> int:
+    """Step on request: reads `step K` lines on stdin, answers `TIME seconds`; `quit` ends it."""
+    import torch
+
+    import casa_plugin
+
+    config, harness = build_harness(name, data, device)
+    info = {"package": str(Path(casa_plugin.__file__).resolve().parent), "torch_threads": torch.get_num_threads(),
+            "samples_per_step": samples_per_step(config),
+            "rays_per_batch": config.pipeline.datamanager.train_num_rays_per_batch}
+    print("READY " + json.dumps(info), flush=True)
+    for line in sys.stdin:
+        words = line.split()
+        if not words or words[0] == "quit":
+            break
+        print(f"TIME {timed_step(harness, int(words[1]), device)!r}", flush=True)
+    return 0
+
+
+class _Worker:
+    """A ``worker`` subprocess importing ``casa_plugin`` from ``root``."""
+
+    def __init__(self, root: Path, name: str, data: Path, device: str) -> None:
+        env = dict(os.environ, PYTHONPATH=str(root) + os.pathsep + os.environ.get("PYTHONPATH", ""))
+        self.proc = subprocess.Popen([sys.executable, __file__, "--_worker", name, "--data", str(data),
+                                      "--device", device], cwd=root, env=env, stdin=subprocess.PIPE,
+                                     stdout=subprocess.PIPE, text=True)
+        self.info = json.loads(self._expect("READY "))
+        if Path(self.info["package"]) != (root / "casa_plugin").resolve():
+            raise RuntimeError(f"worker for {root} imported casa_plugin from {self.info['package']}")
+
+    def _expect(self, prefix: str) -> str:
+        for line in self.proc.stdout:
+            if line.startswith(prefix):
+                return line[len(prefix):].strip()
+        raise RuntimeError(f"worker exited (status {self.proc.wait()}) before answering {prefix.strip()}")
+
+    def step(self, step: int) -> float:
+        self.proc.stdin.write(f"step {step}\n")
+        self.proc.stdin.flush()
+        return float(self._expect("TIME "))
+
+    def close(self) -> None:
+        if self.proc.poll() is None:
+            self.proc.stdin.write("quit\n")
+            self.proc.stdin.close()
+            self.proc.wait()
+
+
+def compare(rev: str, name: str, data: Path, iters: int, warmup: int, device: str) -> dict:
+    """Working tree vs revision ``rev``, stepped alternately in one run (see the module docstring)."""
+    repo = Path(__file__).resolve().parents[1]
+    commit = subprocess.run(["git", "rev-parse", "--verify", rev + "^{commit}"], cwd=repo, check=True,
+                            capture_output=True, text=True).stdout.strip()
+    tmp = Path(tempfile.mkdtemp(prefix="casa-baseline-"))
+    tree = tmp / "tree"
+    subprocess.run(["git", "worktree", "add", "--detach", str(tree), commit], cwd=repo, check=True,
+                   capture_output=True, text=True)
+    workers = {}
+    try:
+        workers["baseline"] = _Worker(tree, name, data, device)
+        workers["current"] = _Worker(repo, name, data, device)
+        times = {"baseline": [], "current": []}
+        for step in range(warmup + iters):
+            order = ["baseline", "current"] if step % 2 == 0 else ["current", "baseline"]
+            for key in order:
+                elapsed = workers[key].step(step)
+                if step >= warmup:
+                    times[key].append(elapsed)
+    finally:
+        for w in workers.values():
+            w.close()
+        subprocess.run(["git", "worktree", "remove", "--force", str(tree)], cwd=repo, capture_output=True)
+        import shutil
+
+        shutil.rmtree(tmp, ignore_errors=True)
+    result = {"config": name, "baseline_rev": rev, "baseline_commit": commit, "iters": iters, "warmup": warmup}
+    for key, w in workers.items():
+        med = statistics.median(times[key])
+        quart = statistics.quantiles(times[key], n=4)
+        result[key] = {"median_s_per_it": med, "iqr_s": [quart[0], quart[2]],
+                       "samples_per_s": w.info["samples_per_step"] / med, **w.info}
+    result["speedup"] = result["current"]["samples_per_s"] / result["baseline"]["samples_per_s"]
+    return result
+
+
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--data", type=Path)
@@ -79,9 +196,13 @@ def main() -> int:
     parser.add_argument("--device", default=None)
     parser.add_argument("--configs", default="cpu,paper-128rays", help=f"comma-separated, of {', '.join(CONFIGS)}")
     parser.add_argument("--json", type=Path, help="also write the results here")
+    parser.add_argument("--baseline-rev", help="compare with this git revision, interleaved in one run")
     parser.add_argument("--_one", help=argparse.SUPPRESS)
+    parser.add_argument("--_worker", help=argparse.SUPPRESS)
     args = parser.parse_args()
     device = args.device or ("cuda" if __import__("torch").cuda.is_available() else "cpu")
+    if args._worker:
+        return worker(args._worker, str(args.data), device)
     if args._one:
         print("RESULT " + json.dumps(measure(args._one, str(args.data), args.iters, args.warmup, device)))
         return 0
@@ -89,6 +210,21 @@ def main() -> int:
         parser.error("--iters must be >= 10 (median of at least 10 iterations)")
     data = room_data(args.data)
     print(f"machine: {machine()}  device: {device}")
+    if args.baseline_rev:
+        results = []
+        for name in args.configs.split(","):
+            res = compare(args.baseline_rev, name, data, args.iters, args.warmup, device)
+            results.append(res)
+            for key in ("baseline", "current"):
+                r = res[key]
+                label = f"{args.baseline_rev} ({res['baseline_commit'][:7]})" if key == "baseline" else "working tree"
+                print(f"{name:14s} {label:22s} median {r['median_s_per_it']:.3f} s/it (IQR {r['iqr_s'][0]:.3f}-"
+                      f"{r['iqr_s'][1]:.3f})  {r['samples_per_s']:8.0f} samples/s  ({r['torch_threads']} threads)",
+                      flush=True)
+        if args.json:
+            args.json.write_text(json.dumps({"machine": machine(), "results": results}, indent=2))
+        print(" ".join(f"speedup={r['speedup']:.3f}" for r in results))
+        return 0
     results = []
     for name in args.configs.split(","):
         cmd = [sys.executable, __file__, "--_one", name, "--data", str(data), "--iters", str(args.iters),

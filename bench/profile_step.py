@@ -32,7 +32,7 @@ def main() -> int:
     import torch
     from torch.profiler import ProfilerActivity, profile
 
-    from casa_plugin.cli.train import build_config, trainer_argv
+    from casa_plugin.experiments.stages import build_config, trainer_argv
     from casa_plugin.ns.harness import Harness, seed_everything
 
     data = room_data(args.data)

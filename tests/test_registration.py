@@ -102,9 +102,9 @@ def test_broken_tinycudann_does_not_break_ns_train(tmp_path):
                                hidden_dim=16, geo_feat_dim=7).setup(
             aabb=torch.tensor([[-1.0] * 3, [1.0] * 3]), num_images=1,
             spatial_distortion=SceneContraction(order=float('inf')))
-        print(type(f.encoding.grid).__name__, f.encoding.grid.tcnn_encoding is None)
+        print(type(f.encoding.grid).__name__, getattr(f.encoding.grid, 'tcnn_encoding', None) is None)
         """
     )
     out = _run([sys.executable, "-c", code], env=env)
     assert out.returncode == 0, out.stderr
-    assert out.stdout.split()[-2:] == ["HashEncoding", "True"]
+    assert out.stdout.split()[-2:] == ["HashGrid", "True"]  # the plugin's pure-PyTorch grid

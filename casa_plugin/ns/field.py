@@ -8,8 +8,10 @@ What it changes in the host, and only that:
   host). Here the host constructor is handed a copy of the config with
   ``encoding_type="periodic"`` (a value for which it builds nothing), and
   ``initialize_geo_layers`` installs the grid itself: nerfstudio's ``HashEncoding`` with
-  the tcnn backend when importable and the pure-PyTorch backend otherwise, or a
-  zero-width placeholder when the grid is off (the MonoSDF-MLP setting).
+  the tcnn backend when importable, otherwise the plugin's pure-PyTorch ``HashGrid``
+  (``casa_plugin.core.hashgrid``: nerfstudio's torch backend batched over levels and
+  corners, bit-identical features, explicit first and second derivatives, the same
+  parameter), or a zero-width placeholder when the grid is off (the MonoSDF-MLP setting).
 * Nothing else: positional encodings (6 frequencies for positions, 4 for view
   directions, hard-coded in the host), the 8x256 Softplus(beta=100) geometry MLP with a
   skip at layer 4, weight norm, the inside-outside geometric initialisation, the colour
@@ -29,6 +31,8 @@ from torch import nn
 from nerfstudio.field_components.encodings import HashEncoding
 from nerfstudio.fields.sdf_field import SDFField, SDFFieldConfig
 
+from casa_plugin.core.hashgrid import HashGrid
+
 
 class _NoGridFeature(nn.Module):
     """Placeholder for the host's ``self.encoding`` when the grid is off (0 features)."""
@@ -40,9 +44,14 @@ class _NoGridFeature(nn.Module):
 
 
 class _GridFeature(nn.Module):
-    """nerfstudio ``HashEncoding`` exposing the ``n_output_dims`` attribute the host reads."""
+    """A hash-grid encoding exposing the ``n_output_dims`` attribute the host reads.
 
-    def __init__(self, encoding: HashEncoding) -> None:
+    ``grid`` is nerfstudio's ``HashEncoding`` (tcnn) or the plugin's batched pure-PyTorch
+    ``HashGrid`` (the same features, parameter name and shape), so the state-dict key
+    ``encoding.grid.hash_table`` is the same for both.
+    """
+
+    def __init__(self, encoding: nn.Module) -> None:
         super().__init__()
         self.grid = encoding
         self.n_output_dims = encoding.get_out_dim()
@@ -114,15 +123,20 @@ class CasaSDFField(SDFField):
                 "use --pipeline.model.sdf-field.grid-implementation torch (or auto)"
             )
         use_tcnn = cfg.grid_implementation == "tcnn" or (cfg.grid_implementation == "auto" and tcnn_available())
+        if not use_tcnn:
+            # nerfstudio's torch backend, batched over levels and corners with explicit derivatives
+            # (casa_plugin.core.hashgrid): the same features, table layout and initialisation
+            return _GridFeature(HashGrid(num_levels=cfg.num_levels, min_res=cfg.base_res, max_res=cfg.max_res,
+                                         log2_hashmap_size=cfg.log2_hashmap_size,
+                                         features_per_level=cfg.features_per_level))
         encoding = HashEncoding(
             num_levels=cfg.num_levels,
             min_res=cfg.base_res,
             max_res=cfg.max_res,
             log2_hashmap_size=cfg.log2_hashmap_size,
             features_per_level=cfg.features_per_level,
-            implementation="tcnn" if use_tcnn else "torch",
-            # the torch backend interpolates linearly only
-            interpolation=("Smoothstep" if cfg.smoothstep else "Linear") if use_tcnn else None,
+            implementation="tcnn",
+            interpolation="Smoothstep" if cfg.smoothstep else "Linear",
         )
         return _GridFeature(encoding)
 

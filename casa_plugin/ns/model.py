@@ -26,6 +26,7 @@ from nerfstudio.utils.rich_utils import CONSOLE
 from casa_plugin.core import priors
 from casa_plugin.ns.data import PRIOR_MASK
 from casa_plugin.ns.field import CasaSDFFieldConfig
+from casa_plugin.ns.host_memory import keep_freed_memory
 
 
 @dataclass
@@ -124,6 +125,8 @@ class CasaMonoSDFModel(NeuSModel):
     config: CasaMonoSDFModelConfig
 
     def populate_modules(self) -> None:
+        # CPU steps reuse their large temporaries instead of page-faulting fresh ones (host_memory)
+        keep_freed_memory()
         with _offline_lpips(self.config.lpips_alexnet_weights):
             super().populate_modules()
         self.anneal_end = self.config.cos_anneal_end
