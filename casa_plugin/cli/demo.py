@@ -67,6 +67,7 @@ def run(args) -> int:
     from casa_plugin.ns.extraction import extract_run_mesh
     from casa_plugin.experiments.stages import budget_flags, build_config, train, trainer_argv
     from casa_plugin.ns.checkpoint import load_run
+    from casa_plugin.saua.cache import MANIFEST_NAME, default_cache_dir
     from casa_plugin.synth import generate_dataset
 
     out = args.output
@@ -89,7 +90,7 @@ def run(args) -> int:
                         + ", ".join(repr(n) for n, r in rows.items() if not r.get("xi_constant_from")))
     row = rows[args.row]
     method = row["method"]
-    if method == "casa-sdf" and not (data / "casa_uncertainty" / "manifest.json").is_file():
+    if method == "casa-sdf" and not (default_cache_dir(data) / MANIFEST_NAME).is_file():
         _stage("2/5 SAUA caches (casa precompute --kappa synthetic)")
         from casa_plugin.cli import main as casa_main
 

@@ -13,13 +13,24 @@ Pure functions on tensors (no nerfstudio):
 
 from __future__ import annotations
 
-from typing import Callable, Optional, Tuple
+from typing import Callable, Literal, Optional, Tuple, get_args
 
 import torch
 from torch import Tensor
 
+#: the paper's CALADT defaults: modulation strength lambda_H and exponent alpha_H; the gate opens
+#: between tau_0 and tau_1; xi is evaluated within BAND_M metres of the surface; the finite-difference
+#: step of the curvature proxy is DELTA_REL x R (R: the scene's bounding-sphere radius)
+LAMBDA_H, ALPHA_H = 1.0, 2.0
+TAU_0, TAU_1 = 0.3, 0.6
+BAND_M = 0.05
+DELTA_REL = 0.01
+#: the modulation signals xi (the paper's is 'curvature'; the others are ablation controls)
+Signal = Literal["curvature", "angmf", "fixed", "constant"]
+SIGNALS = get_args(Signal)
 
-def progress_gate(tau: float, tau_0: float = 0.3, tau_1: float = 0.6) -> float:
+
+def progress_gate(tau: float, tau_0: float = TAU_0, tau_1: float = TAU_1) -> float:
     """g(tau): 0 for tau <= tau_0, linear up to 1 at tau_1, 1 afterwards (paper: tau_0 = 0.3, tau_1 = 0.6).
 
     Example: g(0.45) = (0.45 - 0.3) / (0.6 - 0.3) = 0.5.
@@ -166,7 +177,7 @@ def xi_from_curvature(h_est: Tensor, radius: float) -> Tensor:
     return torch.tanh(h_est * radius)
 
 
-def sharpness_modulation(xi: Tensor, gate: float, lambda_h: float = 1.0, alpha_h: float = 2.0) -> Tensor:
+def sharpness_modulation(xi: Tensor, gate: float, lambda_h: float = LAMBDA_H, alpha_h: float = ALPHA_H) -> Tensor:
     """Psi_H(x, tau) = 1 + g(tau) lambda_H xi(x)^alpha_H   (so s(x, tau) = s_base Psi_H).
 
     Example: xi = 0.5, g = 1, lambda_H = 1, alpha_H = 2 -> Psi_H = 1.25.
@@ -184,8 +195,8 @@ def caladt_modulation(
     delta: float,
     radius: float,
     gate: float,
-    lambda_h: float = 1.0,
-    alpha_h: float = 2.0,
+    lambda_h: float = LAMBDA_H,
+    alpha_h: float = ALPHA_H,
     signal: str = "curvature",
     xi_signal: Tensor = None,
     per_ray: Optional[Tuple[int, int]] = None,

@@ -20,16 +20,19 @@ numpy arrays (it runs once, before training, over maps read from disk).
 
 from __future__ import annotations
 
-from typing import Iterable, Optional, Union
+from typing import Iterable, Literal, Optional, Union, get_args
 
 import numpy as np
 import torch
 from torch import Tensor
 
-#: the prior-weight schedules of the paper's SAUA ablation (Table "prior-weighting schedules")
-SCHEDULES = ("uniform", "static-threshold", "inverse-uncertainty", "annealing")
-#: the uncertainty sources of the paper's ablation (Table "uncertainty sources")
-SOURCES = ("sem", "photo", "both")
+#: the prior-weight schedules of the paper's SAUA ablation (Table "prior-weighting schedules"); the
+#: paper's method first (the configuration's default)
+Schedule = Literal["annealing", "uniform", "static-threshold", "inverse-uncertainty"]
+SCHEDULES = get_args(Schedule)
+#: the uncertainty sources of the paper's ablation (Table "uncertainty sources"); the method's first
+Source = Literal["both", "sem", "photo"]
+SOURCES = get_args(Source)
 
 #: paper defaults (Implementation Details: lambda_base = 0.1, eta = 4.0, eps = 1e-3)
 LAMBDA_BASE, ETA, EPS = 0.1, 4.0, 1e-3

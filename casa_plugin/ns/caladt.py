@@ -23,27 +23,27 @@ from torch import Tensor
 
 from nerfstudio.cameras.rays import RaySamples
 
-from casa_plugin.core.caladt import XiLattice, caladt_modulation, progress_gate
+from casa_plugin.core.caladt import (ALPHA_H, BAND_M, DELTA_REL, LAMBDA_H, SIGNALS, TAU_0, TAU_1, Signal, XiLattice,
+                                     caladt_modulation, progress_gate)
 from casa_plugin.core.neus import neus_alpha
 from casa_plugin.ns.field import CasaSDFField, CasaSDFFieldConfig
-
-#: key of the per-sample sharpness s in the field outputs (and of the rendered map in the model outputs)
-SHARPNESS = "sharpness"
+from casa_plugin.ns.keys import SHARPNESS, U_SEM
+from casa_plugin.ns.progress import TrainingProgress
 
 
 @dataclass
 class CaladtConfig:
     """CALADT: curvature-aware locally adaptive NeuS sharpness (paper defaults)."""
 
-    lambda_h: float = 1.0
+    lambda_h: float = LAMBDA_H
     """lambda_H, strength of the modulation (0 recovers the baseline exactly)."""
-    alpha_h: float = 2.0
+    alpha_h: float = ALPHA_H
     """alpha_H, exponent on xi."""
-    tau_0: float = 0.3
+    tau_0: float = TAU_0
     """Progress (step / max steps) where the gate g(tau) starts to open."""
-    tau_1: float = 0.6
+    tau_1: float = TAU_1
     """Progress where the gate is fully open."""
-    signal: Literal["curvature", "angmf", "fixed", "constant"] = "curvature"
+    signal: Signal = SIGNALS[0]
     """Modulation signal xi: 'curvature' = tanh(|H_est| R) (paper); 'angmf' = the ray pixel's U_sem
     (needs the SAUA caches: casa precompute + the uncertainty datamanager; camera renders without a
     cached map, e.g. novel viewer poses, use xi = 0 with a warning); 'fixed' = 0 (global s);
@@ -51,9 +51,9 @@ class CaladtConfig:
     xi_constant: float = 0.0
     """c for signal 'constant' (xi = c everywhere, in [0, 1]); e.g. the mean near-surface xi that a
     'curvature' run logs (caladt_xi.json in its run folder)."""
-    band_m: float = 0.05
+    band_m: float = BAND_M
     """xi is evaluated only where |f(x)| < band_m metres (converted with the dataset's recorded scale); 0 elsewhere."""
-    delta_rel: float = 0.01
+    delta_rel: float = DELTA_REL
     """Finite-difference step delta = delta_rel * R (paper: 0.01 R)."""
     xi_points: Literal["per-sample", "lattice", "per-ray"] = "per-sample"
     """Where |H_est| is evaluated: 'per-sample' = at every near-surface sample (the paper, exact); 'lattice' = exactly
@@ -89,7 +89,8 @@ class CaladtSDFField(CasaSDFField):
         self.caladt = CaladtConfig()
         self.caladt_radius = 1.0
         self.caladt_band = 0.05
-        self.progress = 0.0
+        #: tau, shared with the model that owns it (CasaSDFModel.training_progress); its own until then
+        self.training_progress = TrainingProgress()
         self._per_sample_sharpness: Optional[Tensor] = None
         self._warned_no_u_sem = False
         self.xi_lattice: Optional[XiLattice] = None
@@ -109,9 +110,14 @@ class CaladtSDFField(CasaSDFField):
         if self.xi_lattice is not None:
             self.xi_lattice.begin_step(step)
 
+    @property
+    def progress(self) -> float:
+        """Training progress tau = step / max steps, in [0, 1]."""
+        return self.training_progress.tau
+
     def set_progress(self, tau: float) -> None:
-        """Training progress tau = step / max steps, clipped to [0, 1]."""
-        self.progress = min(max(float(tau), 0.0), 1.0)
+        """Set tau (clipped to [0, 1]); during training the model advances it every step."""
+        self.training_progress.set_tau(tau)
 
     @property
     def gate(self) -> float:
@@ -151,8 +157,8 @@ class CaladtSDFField(CasaSDFField):
         configuration error); renders of a camera without a cached map (a novel viewer pose,
         a mesh query) use xi = 0 and warn once."""
         metadata = ray_samples.metadata or {}
-        if "u_sem" in metadata:
-            return metadata["u_sem"].reshape(-1)
+        if U_SEM in metadata:
+            return metadata[U_SEM].reshape(-1)
         if self.training:
             raise RuntimeError(
                 "CALADT signal 'angmf' needs the per-ray U_sem of the SAUA caches: run "

@@ -22,8 +22,11 @@ from torch import Tensor
 
 from nerfstudio.engine.callbacks import TrainingCallback, TrainingCallbackAttributes, TrainingCallbackLocation
 
+from casa_plugin.core.saua import EPS, ETA, LAMBDA_BASE, SCHEDULES, SOURCES, THRESHOLD, Schedule, Source
 from casa_plugin.ns.caladt import CaladtConfig, CaladtSDFField, CaladtSDFFieldConfig
+from casa_plugin.ns.keys import U_PHOTO, U_SEM, U_TOTAL
 from casa_plugin.ns.model import CasaMonoSDFModel, CasaMonoSDFModelConfig
+from casa_plugin.ns.progress import TrainingProgress
 
 
 @dataclass
@@ -33,21 +36,21 @@ class SauaConfig:
     The objective is L_rgb + lambda_eik L_eik + mean_r w_prior(r, tau) (lambda_n L_normal(r) + lambda_d L_depth(r)).
     """
 
-    schedule: Literal["annealing", "uniform", "static-threshold", "inverse-uncertainty"] = "annealing"
+    schedule: Schedule = SCHEDULES[0]
     """Prior-weight schedule (the paper's schedule table): 'annealing' w = lambda_base exp(-eta tau / (1 - U_total + eps))
     (Eq. saua); 'uniform' w = 1 (the baseline; needs no caches); 'static-threshold' w = 1[U_total < threshold];
     'inverse-uncertainty' w = 1 - U_total (static, no time decay)."""
-    sources: Literal["both", "sem", "photo"] = "both"
+    sources: Source = SOURCES[0]
     """Uncertainty sources (the paper's sources table): U_total = max(U_sem, U_photo) ('both'), U_sem or U_photo."""
-    lambda_base: Union[float, Literal["matched"]] = 0.1
+    lambda_base: Union[float, Literal["matched"]] = LAMBDA_BASE
     """lambda_base, initial prior strength of the annealing schedule (paper: 0.1). 'matched' (ours): set once at
     setup from the cached maps so that the run's time-averaged prior mass M (mean of w_prior over training pixels
     and tau) equals the static-threshold baseline's M on this dataset. M and lambda_base go to saua_mass.json."""
-    eta: float = 4.0
+    eta: float = ETA
     """eta, global annealing speed (paper: 4.0)."""
-    eps: float = 1e-3
+    eps: float = EPS
     """epsilon of Eq. saua (paper: 1e-3)."""
-    threshold: float = 0.5
+    threshold: float = THRESHOLD
     """U_total threshold of the static-threshold schedule."""
     histogram_every: int = 500
     """Log a TensorBoard histogram of w_prior every N steps (0: never)."""
@@ -100,21 +103,26 @@ class CasaSDFModel(CasaMonoSDFModel):
         band = self.config.caladt.band_m * field_units_per_metre(metadata)
         bounds = (float(aabb.min()), float(aabb.max()))  # the xi lattice covers the scene box (a cube around it)
         self.field.configure_caladt(self.config.caladt, radius=radius, band=band, bounds=bounds)
-        self.total_steps: Optional[int] = None
+        #: tau: the one owner of training progress; CALADT's gate (the field) and SAUA's annealing read it
+        self.training_progress = TrainingProgress()
+        self.field.training_progress = self.training_progress
         lam = self.config.saua.lambda_base
         #: lambda_base in use: the configured number, or (for 'matched') resolved by setup_prior_mass
         self.lambda_base: Optional[float] = None if lam == "matched" else float(lam)
         self.prior_mass_record: Optional[Dict] = None
         self.run_dir: Optional[Path] = None
 
+    @property
+    def total_steps(self) -> Optional[int]:
+        return self.training_progress.total_steps
+
     def set_total_steps(self, total_steps: int) -> None:
         """Number of training iterations tau is measured against (the trainer's max_num_iterations)."""
-        self.total_steps = max(int(total_steps), 1)
+        self.training_progress.set_total_steps(total_steps)
 
     def update_to_step(self, step: int) -> None:
         """Called by nerfstudio on checkpoint load and here before every training iteration."""
-        if self.total_steps is not None:
-            self.field.set_progress(step / self.total_steps)
+        self.training_progress.update(step)
         self.field.set_step(step)
 
     def get_training_callbacks(self, training_callback_attributes: TrainingCallbackAttributes) -> List[TrainingCallback]:
@@ -140,7 +148,7 @@ class CasaSDFModel(CasaMonoSDFModel):
     def get_outputs_for_camera(self, camera, obb_box=None):
         """The host's camera render, with the camera's cached U_sem map (when the datamanager attached one)
         on the ray bundle, so that CALADT's 'angmf' signal has its per-ray xi on eval images too."""
-        from casa_plugin.ns.uncertainty import CAMERA_U_SEM
+        from casa_plugin.ns.keys import CAMERA_U_SEM
 
         metadata = dict(camera.metadata or {})
         u_sem = metadata.pop(CAMERA_U_SEM, None)
@@ -151,7 +159,7 @@ class CasaSDFModel(CasaMonoSDFModel):
             height, width = bundle.shape[:2]
             if tuple(u_sem.shape[-2:]) != (height, width):
                 raise ValueError(f"U_sem map {tuple(u_sem.shape)} does not match the camera's {height}x{width} pixels")
-            bundle.metadata = {**(bundle.metadata or {}), "u_sem": u_sem.reshape(height, width, 1).to(bundle.origins)}
+            bundle.metadata = {**(bundle.metadata or {}), U_SEM: u_sem.reshape(height, width, 1).to(bundle.origins)}
         return self.get_outputs_for_camera_ray_bundle(bundle)
 
     # ------------------------------------------------------------------ SAUA
@@ -174,9 +182,9 @@ class CasaSDFModel(CasaMonoSDFModel):
             record = {"schedule": cfg.schedule, "prior_mass": 1.0, "baseline_prior_mass": None,
                       "relative_to_baseline": None, "lambda_base": self.lambda_base, "lambda_base_mode": "unused"}
         else:
-            u_total = fuse_uncertainty(maps.get("u_sem"), maps.get("u_photo"), cfg.sources)
+            u_total = fuse_uncertainty(maps.get(U_SEM), maps.get(U_PHOTO), cfg.sources)
             # the reference: the components table's Baseline (static threshold on max(U_sem, U_photo))
-            u_both = fuse_uncertainty(maps["u_sem"], maps["u_photo"], "both")
+            u_both = fuse_uncertainty(maps[U_SEM], maps[U_PHOTO], "both")
             baseline = prior_mass(u_both, "static-threshold", threshold=cfg.threshold)
             mode = "matched" if cfg.lambda_base == "matched" else "set"
             if mode == "matched":
@@ -222,7 +230,7 @@ class CasaSDFModel(CasaMonoSDFModel):
         cfg = self.config.saua
         if cfg.schedule == "uniform":
             return None
-        needed = {"both": ("u_sem", "u_photo"), "sem": ("u_sem",), "photo": ("u_photo",)}[cfg.sources]
+        needed = {"both": (U_SEM, U_PHOTO), "sem": (U_SEM,), "photo": (U_PHOTO,)}[cfg.sources]
         missing = [k for k in needed if k not in batch]
         if missing:
             raise RuntimeError(
@@ -230,11 +238,11 @@ class CasaSDFModel(CasaMonoSDFModel):
                 "the batch): run `casa precompute --data DATA` and train with the uncertainty datamanager "
                 "(casa-sdf's default), or use --pipeline.model.saua.schedule uniform"
             )
-        u_total = fuse_uncertainty(batch.get("u_sem"), batch.get("u_photo"), cfg.sources).to(self.device)
+        u_total = fuse_uncertainty(batch.get(U_SEM), batch.get(U_PHOTO), cfg.sources).to(self.device)
         if self.lambda_base is None:
             raise RuntimeError("lambda-base 'matched' is resolved from the caches when training starts "
                                "(setup_prior_mass); it was not, so there is no prior weight to use")
-        weights = prior_weight(u_total.reshape(-1), self.field.progress, cfg.schedule, lambda_base=self.lambda_base,
+        weights = prior_weight(u_total.reshape(-1), self.training_progress.tau, cfg.schedule, lambda_base=self.lambda_base,
                                eta=cfg.eta, eps=cfg.eps, threshold=cfg.threshold)
         self.last_prior_weights = weights.detach()
         return weights
@@ -270,9 +278,9 @@ class CasaSDFModel(CasaMonoSDFModel):
         from nerfstudio.utils import colormaps
 
         metrics, images = super().get_image_metrics_and_images(outputs, batch)
-        if "u_sem" in batch and "u_photo" in batch:
-            maps = {"u_sem": batch["u_sem"], "u_photo": batch["u_photo"]}
-            maps["u_total"] = fuse_uncertainty(maps["u_sem"], maps["u_photo"], self.config.saua.sources)
+        if U_SEM in batch and U_PHOTO in batch:
+            maps = {U_SEM: batch[U_SEM], U_PHOTO: batch[U_PHOTO]}
+            maps[U_TOTAL] = fuse_uncertainty(maps[U_SEM], maps[U_PHOTO], self.config.saua.sources)
             for name, value in maps.items():
                 images[name] = colormaps.apply_colormap(value.to(self.device)[..., None].float())
         return metrics, images

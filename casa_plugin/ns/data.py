@@ -32,6 +32,7 @@ from casa_plugin.geometry.frames import homogeneous, opencv_to_opengl_c2w
 # names DataFormatError, read_meta and read_pairs stay importable from here
 from casa_plugin.dataset.validate import (DataFormatError, _require, dataset_path, load_prior,  # noqa: F401
                                           read_meta, read_pairs)
+from casa_plugin.ns.keys import PRIOR_MASK  # the batch key (importers read it from here too)
 
 
 @dataclass
@@ -133,10 +134,6 @@ def homogeneous_intrinsics(k) -> np.ndarray:
     """3x3 pinhole K from a 3x3 or 4x4 intrinsics matrix."""
     k = np.asarray(k, dtype=np.float64)
     return k[:3, :3]
-
-
-#: batch key of the per-pixel prior mask (1 = the depth/normal priors apply, 0 = MonoSDF's mask <= 0.5)
-PRIOR_MASK = "prior_mask"
 
 
 class CasaSDFDataset(InputDataset):

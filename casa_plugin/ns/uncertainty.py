@@ -28,10 +28,7 @@ import torch
 from torch import Tensor
 
 from casa_plugin.ns.datamanager import CasaDataManager, CasaDataManagerConfig
-
-UNCERTAINTY_KEYS = ("u_sem", "u_photo")
-#: camera-metadata key of a whole image's U_sem map (see attach_camera_u_sem)
-CAMERA_U_SEM = "casa_u_sem_image"
+from casa_plugin.ns.keys import CAMERA_U_SEM, U_SEM, UNCERTAINTY_KEYS  # noqa: F401 (CAMERA_U_SEM: importers)
 
 
 class CasaUncertaintyDataManager(CasaDataManager):
@@ -55,8 +52,10 @@ class CasaUncertaintyDataManager(CasaDataManager):
         needs them (SAUA schedules other than uniform, CALADT's angmf signal) raises an error that
         names `casa precompute`."""
         if self.config.uncertainty == "auto":
-            cache = self.config.uncertainty_dir or Path(self.config.dataparser.data) / "casa_uncertainty"
-            return (Path(cache) / "manifest.json").is_file()
+            from casa_plugin.saua.cache import MANIFEST_NAME, default_cache_dir
+
+            cache = self.config.uncertainty_dir or default_cache_dir(Path(self.config.dataparser.data))
+            return (Path(cache) / MANIFEST_NAME).is_file()
         return self.config.uncertainty == "on"
 
     # ------------------------------------------------------------------ loading
@@ -116,7 +115,7 @@ class CasaUncertaintyDataManager(CasaDataManager):
         batch.update(maps)
         if ray_bundle.metadata is None:
             ray_bundle.metadata = {}
-        ray_bundle.metadata["u_sem"] = maps["u_sem"][:, None]
+        ray_bundle.metadata[U_SEM] = maps[U_SEM][:, None]
 
     # ------------------------------------------------------------------ batches
     def next_train(self, step: int):
@@ -133,7 +132,7 @@ class CasaUncertaintyDataManager(CasaDataManager):
         camera, batch = super().next_eval_image(step)
         if self._maps:
             batch.update(self.image_maps(batch["image_idx"], "eval"))
-            attach_camera_u_sem(camera, batch["u_sem"])
+            attach_camera_u_sem(camera, batch[U_SEM])
         return camera, batch
 
 
@@ -159,7 +158,7 @@ class _WithUncertainty:
         for camera, batch in self.loader:
             if self.datamanager._maps:
                 batch.update(self.datamanager.image_maps(batch["image_idx"], "eval"))
-                attach_camera_u_sem(camera, batch["u_sem"])
+                attach_camera_u_sem(camera, batch[U_SEM])
             yield camera, batch
 
     def __getattr__(self, name):

@@ -37,8 +37,9 @@ MANIFEST_NAME = "manifest.json"
 CACHE_FORMAT = "casa-sdf SAUA uncertainty cache"
 #: bump when the meaning or layout of the cached maps changes
 CACHE_VERSION = 1
-#: the cached maps, by name: ``<stem>_<name>.npy``, and the batch keys the datamanager gives them
-MAP_NAMES = ("u_sem", "u_photo")
+#: the cached maps, by name (``<stem>_<name>.npy``; the datamanager's batch keys are these names)
+U_SEM, U_PHOTO = "u_sem", "u_photo"
+MAP_NAMES = (U_SEM, U_PHOTO)
 
 
 class UncertaintyCacheError(RuntimeError):
@@ -261,7 +262,7 @@ def load_uncertainty_cache(data_dir: Path, image_filenames: Sequence[Path], heig
     u_sem = np.empty((len(wanted), height, width), dtype=np.float32)
     u_photo = np.empty_like(u_sem)
     for p, i in rows.items():
-        for name, target in (("u_sem", u_sem), ("u_photo", u_photo)):
+        for name, target in ((U_SEM, u_sem), (U_PHOTO, u_photo)):
             rec = entries[p]["outputs"].get(name)
             target[i] = _read_output(folder, rec, name, (height, width), fix)
     return UncertaintyCache(u_sem=u_sem, u_photo=u_photo, index=rows, manifest=manifest, folder=folder)
@@ -303,7 +304,7 @@ def dataset_cache(data_dir: Path, uncertainty_dir: Optional[Path] = None, check_
 
 
 __all__ = [
-    "CACHE_DIRNAME", "CACHE_FORMAT", "CACHE_VERSION", "MANIFEST_NAME", "MAP_NAMES", "Fingerprinter", "UncertaintyCache",
+    "CACHE_DIRNAME", "CACHE_FORMAT", "CACHE_VERSION", "MANIFEST_NAME", "MAP_NAMES", "U_PHOTO", "U_SEM", "Fingerprinter", "UncertaintyCache",
     "UncertaintyCacheError", "camera_record", "dataset_cache", "default_cache_dir", "load_uncertainty_cache", "map_file",
     "output_valid", "precompute_command", "read_manifest", "rel_path", "sha1_json",
 ]

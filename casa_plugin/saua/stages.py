@@ -27,8 +27,9 @@ import numpy as np
 
 from casa_plugin.dataset.frames import Frame
 from casa_plugin.fileio import atomic_save_npy, atomic_write_json, remove_stale_temporaries
-from casa_plugin.saua.cache import (CACHE_FORMAT, CACHE_VERSION, MANIFEST_NAME, Fingerprinter, camera_record,
-                                    default_cache_dir, map_file, output_valid, read_manifest, rel_path, sha1_json)
+from casa_plugin.saua.cache import (CACHE_FORMAT, CACHE_VERSION, MANIFEST_NAME, U_PHOTO, U_SEM, Fingerprinter,
+                                    camera_record, default_cache_dir, map_file, output_valid, read_manifest, rel_path,
+                                    sha1_json)
 from casa_plugin.saua.inputs import PrecomputeError, dataset_frames, load_kappa, load_view
 from casa_plugin.saua.kappa import KAPPA_SOURCES, kappa_files
 
@@ -234,20 +235,20 @@ def compute_maps(frames: Sequence[Frame], entries: List[Dict], manifest: Dict, c
         t0 = time.perf_counter()
         outputs, stats = {}, dict(prev.get("stats", {})) if prev else {}
         what = []
-        if prev.get("key_sem") == e["key_sem"] and output_valid(cache, prev.get("outputs", {}).get("u_sem")):
-            outputs["u_sem"] = prev["outputs"]["u_sem"]
+        if prev.get("key_sem") == e["key_sem"] and output_valid(cache, prev.get("outputs", {}).get(U_SEM)):
+            outputs[U_SEM] = prev["outputs"][U_SEM]
         else:
             u_sem = u_sem_from_kappa(torch.from_numpy(kappas[i]), kappa_0).numpy().astype(np.float32)
-            outputs["u_sem"] = atomic_save_npy(map_file(cache, f.stem, "u_sem"), u_sem)
+            outputs[U_SEM] = atomic_save_npy(map_file(cache, f.stem, U_SEM), u_sem)
             stats["u_sem_mean"] = float(u_sem.mean())
             what.append("U_sem")
-        if prev.get("key_photo") == e["key_photo"] and output_valid(cache, prev.get("outputs", {}).get("u_photo")):
-            outputs["u_photo"] = prev["outputs"]["u_photo"]
+        if prev.get("key_photo") == e["key_photo"] and output_valid(cache, prev.get("outputs", {}).get(U_PHOTO)):
+            outputs[U_PHOTO] = prev["outputs"][U_PHOTO]
         else:
             u_photo, valid_frac = compute_u_photo(views[i], [views[j] for j in sources[i]], opts.warp,
                                                   opts.occlusion_tolerance)
             e["depth_alignment"] = views.alignment[i]
-            outputs["u_photo"] = atomic_save_npy(map_file(cache, f.stem, "u_photo"), u_photo)
+            outputs[U_PHOTO] = atomic_save_npy(map_file(cache, f.stem, U_PHOTO), u_photo)
             stats["u_photo_mean"] = float(u_photo.mean())
             stats["valid_view_fraction"] = valid_frac
             what.append("U_photo")

@@ -1,0 +1,21 @@
+"""The names under which the plugin's tensors travel: batch keys, ray / camera metadata keys, field
+and model output keys. One definition each; every reader and writer imports it from here.
+
+The SAUA maps keep the names of their cache files (``<stem>_u_sem.npy``): the datamanager puts
+the cached map ``u_sem`` into the batch as ``batch[U_SEM]``.
+"""
+
+from casa_plugin.saua.cache import U_PHOTO, U_SEM
+
+#: per-pixel U_total = fused U_sem / U_photo (SAUA), in eval images
+U_TOTAL = "u_total"
+#: the SAUA maps a batch carries
+UNCERTAINTY_KEYS = (U_SEM, U_PHOTO)
+#: camera-metadata key of a whole image's U_sem map (a one-camera render carries it to its rays)
+CAMERA_U_SEM = "casa_u_sem_image"
+#: per-sample NeuS sharpness s in the field outputs, and the rendered map in the model outputs (CALADT)
+SHARPNESS = "sharpness"
+#: per-pixel prior mask in the batch (1 = the depth/normal priors apply, 0 = MonoSDF's mask <= 0.5)
+PRIOR_MASK = "prior_mask"
+
+__all__ = ["CAMERA_U_SEM", "PRIOR_MASK", "SHARPNESS", "UNCERTAINTY_KEYS", "U_PHOTO", "U_SEM", "U_TOTAL"]
