@@ -24,9 +24,8 @@ import tempfile
 import time
 from pathlib import Path
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-from benchutil import machine, room_data, rss_mb, timed_step  # noqa: E402
-from iteration_cost import CONFIGS  # noqa: E402
+from casa_plugin.experiments.benchmarks import machine, room_data, rss_mb, timed_step
+from iteration_cost import CONFIGS  # a sibling script: bench/ is the script's folder on sys.path
 
 
 def build(method: str, config_name: str, data: Path, device: str, extra=()):

@@ -26,8 +26,7 @@ import tempfile
 import time
 from pathlib import Path
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-from benchutil import machine, rss_mb, timed_step  # noqa: E402
+from casa_plugin.experiments.benchmarks import machine, rss_mb, timed_step
 
 
 def variant_harness(row: dict, data: Path, device: str, recipe: str = "cpu", extra=()):

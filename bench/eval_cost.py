@@ -29,8 +29,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-from benchutil import machine  # noqa: E402
+from casa_plugin.experiments.benchmarks import machine
 
 ROOT = Path(__file__).resolve().parents[1]
 

@@ -33,8 +33,7 @@ import tempfile
 import time
 from pathlib import Path
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-from benchutil import machine  # noqa: E402
+from casa_plugin.experiments.benchmarks import machine
 
 
 def eight_sources(pairs, frames, i, k=8):

@@ -1,0 +1,62 @@
+"""Helpers the benchmarks (``bench/``) share: the machine line, the process's resident memory, the
+`room` scene on demand and one timed training step."""
+
+from __future__ import annotations
+
+import os
+import platform
+import time
+from pathlib import Path
+
+
+def machine() -> str:
+    """CPU model, cores, platform, torch threads, GPU (if any) and the load average now."""
+    import torch
+
+    cpu = platform.processor() or platform.machine()
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                cpu = line.split(":", 1)[1].strip()
+                break
+    except OSError:
+        pass
+    gpu = torch.cuda.get_device_name(0) if torch.cuda.is_available() else "no GPU"
+    load = os.getloadavg()[0] if hasattr(os, "getloadavg") else float("nan")
+    return (f"{cpu}, {os.cpu_count()} cores, {gpu}, torch {torch.__version__} "
+            f"({torch.get_num_threads()} threads), {platform.platform()}, load average {load:.2f}")
+
+
+def rss_mb() -> float:
+    """Current resident set size of this process in MiB (Linux)."""
+    with open("/proc/self/statm") as handle:
+        return int(handle.read().split()[1]) * os.sysconf("SC_PAGE_SIZE") / 2**20
+
+
+def room_data(data=None) -> Path:
+    """``data``, or (when None) the synthetic `room` scene (seed 0) generated into a temporary folder."""
+    import tempfile
+
+    if data is not None:
+        return Path(data)
+    from casa_plugin.synth import generate_dataset
+
+    root = Path(tempfile.mkdtemp()) / "room"
+    generate_dataset(root, preset="room", seed=0, verbose=False)
+    return root
+
+
+def timed_step(harness, step: int, device: str) -> float:
+    """Seconds of one harness training step, seeded by ``step`` (same batches across methods), CUDA-synchronised."""
+    import torch
+
+    from casa_plugin.ns.harness import seed_everything
+
+    seed_everything(step)
+    if device == "cuda":
+        torch.cuda.synchronize()
+    start = time.perf_counter()
+    harness.step(step)
+    if device == "cuda":
+        torch.cuda.synchronize()
+    return time.perf_counter() - start
