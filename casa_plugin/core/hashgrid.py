@@ -138,13 +138,13 @@ class _InterpGrad(torch.autograd.Function):
         grad_offset = torch.stack([_contract(dots, offset, (a,)) for a in range(3)])
         u = _factors(offset)
         grad_feats = _outer(*u)[None] * g
-        ctx.save_for_backward(offset, feats, grad)
+        ctx.save_for_backward(offset, feats, grad, dots)
         return grad_offset, grad_feats
 
     @staticmethod
     @once_differentiable
     def backward(ctx, gg_offset: Optional[Tensor], gg_feats: Optional[Tensor]):
-        offset, feats, grad = ctx.saved_tensors
+        offset, feats, grad, dots = ctx.saved_tensors
         need_offset, need_feats, need_grad = ctx.needs_input_grad
         g = grad[:, None, None, None]
         out_offset = torch.zeros_like(offset) if need_offset else None
@@ -165,7 +165,6 @@ class _InterpGrad(torch.autograd.Function):
                 v = sum(gg_offset[a] * _outer(*[sign if k == a else u[k] for k in range(3)]) for a in range(3))
                 out_feats = v[None] * g
             if need_offset:
-                dots = (feats * g).sum(0)
                 cross = {(a, b): _contract(dots, offset, (a, b)) for a in range(3) for b in range(a + 1, 3)}
                 out_offset = out_offset + torch.stack([
                     sum(gg_offset[a] * cross[(min(a, b), max(a, b))] for a in range(3) if a != b) for b in range(3)])

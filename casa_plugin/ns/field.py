@@ -32,6 +32,7 @@ from nerfstudio.field_components.encodings import HashEncoding
 from nerfstudio.fields.sdf_field import SDFField, SDFFieldConfig
 
 from casa_plugin.core.hashgrid import HashGrid
+from casa_plugin.core.softplus import Softplus
 
 
 class _NoGridFeature(nn.Module):
@@ -112,6 +113,9 @@ class CasaSDFField(SDFField):
         self._grid_config = config
         super().__init__(host_config, *args, **kwargs)
         self.config = config
+        # the host's Softplus(beta=100), same values and first derivative, with the explicit second
+        # derivative that the eikonal / normal losses take every step (casa_plugin.core.softplus)
+        self.softplus = Softplus(beta=self.softplus.beta, threshold=self.softplus.threshold)
 
     def _build_grid(self) -> nn.Module:
         cfg = self._grid_config
