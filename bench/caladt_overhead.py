@@ -24,7 +24,7 @@ import tempfile
 import time
 from pathlib import Path
 
-from casa_plugin.experiments.benchmarks import machine, room_data, rss_mb, timed_step
+from casa_plugin.experiments.benchmarks import add_timing_arguments, interleaved_steps, machine, room_data, rss_mb
 from iteration_cost import CONFIGS  # a sibling script: bench/ is the script's folder on sys.path
 
 
@@ -47,21 +47,9 @@ LATTICE_FLAGS: list = []  # --lattice-resolution / --lattice-refresh, forwarded 
 
 
 def interleaved(config_name: str, data: Path, iters: int, warmup: int, device: str, xi_points: str) -> dict:
-    import torch
-
     base = build("casa-monosdf", config_name, data, device)
     full = build("casa-sdf", config_name, data, device, ["--pipeline.model.caladt.xi-points", xi_points] + LATTICE_FLAGS)
-    times = {"base": [], "full": []}
-    peaks = {"base": 0.0, "full": 0.0}
-    for step in range(1, warmup + iters + 1):
-        for name, harness in (("base", base), ("full", full)):
-            if device == "cuda":
-                torch.cuda.reset_peak_memory_stats()
-            t = timed_step(harness, step, device)
-            if device == "cuda":
-                peaks[name] = max(peaks[name], torch.cuda.max_memory_allocated() / 2**20)
-            if step > warmup:
-                times[name].append(t)
+    times, peaks = interleaved_steps({"base": base, "full": full}, iters, warmup, device)
     assert full.pipeline.model.field.gate == 1.0
     med = {k: statistics.median(v) for k, v in times.items()}
     mean = {k: statistics.fmean(v) for k, v in times.items()}
@@ -92,11 +80,7 @@ def _lattice_argv(args) -> list:
 
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--data", type=Path)
-    parser.add_argument("--iters", type=int, default=20)
-    parser.add_argument("--warmup", type=int, default=3)
-    parser.add_argument("--device", default=None)
-    parser.add_argument("--configs", default="cpu,paper-128rays")
+    add_timing_arguments(parser, configs="cpu,paper-128rays")
     parser.add_argument("--xi-points", default="per-sample,per-ray",
                         help="CALADT xi evaluation modes to measure; the last line reports the last one")
     parser.add_argument("--memory-iters", type=int, default=8, help="CPU memory: steps per method (default 8)")

@@ -26,7 +26,7 @@ import tempfile
 import time
 from pathlib import Path
 
-from casa_plugin.experiments.benchmarks import machine, rss_mb, timed_step
+from casa_plugin.experiments.benchmarks import interleaved_steps, machine, rss_mb
 
 
 def variant_harness(row: dict, data: Path, device: str, recipe: str = "cpu", extra=()):
@@ -39,22 +39,10 @@ def variant_harness(row: dict, data: Path, device: str, recipe: str = "cpu", ext
 
 
 def time_variants(rows, data: Path, iters: int, warmup: int, device: str):
-    import torch
-
     harnesses = {row["name"]: variant_harness(row, data, device) for row in rows}
     for h in harnesses.values():
         h.pipeline.model.set_total_steps(1)  # tau = 1: CALADT's gate open, SAUA at its end-of-training weights
-    times = {name: [] for name in harnesses}
-    peaks = {name: 0.0 for name in harnesses}
-    for step in range(1, warmup + iters + 1):
-        for name, h in harnesses.items():
-            if device == "cuda":
-                torch.cuda.reset_peak_memory_stats()
-            elapsed = timed_step(h, step, device)
-            if device == "cuda":
-                peaks[name] = max(peaks[name], torch.cuda.max_memory_allocated() / 2**20)
-            if step > warmup:
-                times[name].append(elapsed)
+    times, peaks = interleaved_steps(harnesses, iters, warmup, device)
     return {name: statistics.median(v) for name, v in times.items()}, peaks
 
 

@@ -16,7 +16,7 @@ import sys
 import tempfile
 from pathlib import Path
 
-from casa_plugin.experiments.benchmarks import machine, room_data, timed_step
+from casa_plugin.experiments.benchmarks import add_timing_arguments, interleaved_steps, machine, room_data
 from iteration_cost import CONFIGS  # a sibling script: bench/ is the script's folder on sys.path
 
 
@@ -35,11 +35,7 @@ def build(method: str, config_name: str, data: Path, device: str):
 
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--data", type=Path)
-    parser.add_argument("--iters", type=int, default=20)
-    parser.add_argument("--warmup", type=int, default=3)
-    parser.add_argument("--device", default=None)
-    parser.add_argument("--configs", default="cpu")
+    add_timing_arguments(parser, configs="cpu")
     args = parser.parse_args()
     if args.iters < 20:
         parser.error("--iters must be >= 20")
@@ -54,12 +50,7 @@ def main() -> int:
     line = ""
     for name in args.configs.split(","):
         base, full = build("casa-monosdf", name, data, device), build("casa-sdf", name, data, device)
-        times = {"base": [], "full": []}
-        for step in range(1, args.warmup + args.iters + 1):
-            for key, harness in (("base", base), ("full", full)):
-                t = timed_step(harness, step, device)
-                if step > args.warmup:
-                    times[key].append(t)
+        times, _ = interleaved_steps({"base": base, "full": full}, args.iters, args.warmup, device)
         assert getattr(full.pipeline.model, "last_prior_weights", None) is not None  # SAUA really ran
         med = {k: statistics.median(v) for k, v in times.items()}
         ratio = med["full"] / med["base"]

@@ -42,6 +42,8 @@ import torch.nn as nn
 import torch.nn.functional as F
 from torch import Tensor
 
+from casa_plugin.core.state_dicts import layout_mismatches
+
 ENCODER_NAME = "tf_efficientnet_b5_ap"
 #: (channels) of the skip taps blocks.0, blocks.1, blocks.2, blocks.4, conv_head
 SKIP_CHANNELS = (24, 40, 64, 176, 2048)
@@ -211,11 +213,6 @@ def detect_architecture(state: Mapping[str, Tensor]) -> str:
                                "'decoder.up1._net.1.*' keys (is this an AngMF checkpoint?)")
 
 
-def _format_keys(keys: List[str], limit: int = 20) -> str:
-    shown = ", ".join(keys[:limit])
-    return shown + (f", ... ({len(keys) - limit} more)" if len(keys) > limit else "")
-
-
 def load_angmf(checkpoint: Union[str, Path, Mapping], architecture: str = "auto",
                device: Union[str, torch.device] = "cpu") -> AngMF:
     """Build AngMF and load a checkpoint strictly; returns the model in eval mode on ``device``.
@@ -248,19 +245,9 @@ def load_angmf(checkpoint: Union[str, Path, Mapping], architecture: str = "auto"
     arch = detect_architecture(state) if architecture == "auto" else architecture
     model = AngMF(arch)
     expected = model.state_dict()
-    missing = [k for k in expected if k not in state and not k.endswith("num_batches_tracked")]
-    unexpected = [k for k in state if k not in expected]
-    wrong_shape = [f"{k} {tuple(state[k].shape)} != {tuple(v.shape)}" for k, v in expected.items()
-                   if k in state and tuple(state[k].shape) != tuple(v.shape)]
-    if missing or unexpected or wrong_shape:
+    parts = layout_mismatches(expected, state, optional=lambda key: key.endswith("num_batches_tracked"))
+    if parts:
         head = f"{source} does not match the AngMF layout ({arch} decoder, encoder {ENCODER_NAME}): "
-        parts = []
-        if missing:
-            parts.append(f"missing keys ({len(missing)}): {_format_keys(missing)}")
-        if unexpected:
-            parts.append(f"unexpected keys ({len(unexpected)}): {_format_keys(unexpected)}")
-        if wrong_shape:
-            parts.append(f"shape mismatches ({len(wrong_shape)}): {_format_keys(wrong_shape)}")
         raise AngMFCheckpointError(head + "; ".join(parts))
     full = OrderedDict((k, state.get(k, v)) for k, v in expected.items())
     model.load_state_dict(full, strict=True)

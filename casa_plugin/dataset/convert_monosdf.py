@@ -36,9 +36,8 @@ from typing import Dict, List, Optional, Tuple
 
 import numpy as np
 
-from .sdf_layout import (DEFAULT_SCENE_BOX, ConversionError, Log, abort_output, begin_output, box_exit_points,
-                         check_principal_point, commit_output, covisibility_pairs, jsonable, place_file, report,
-                         validate_written, write_meta, write_pairs)
+from .sdf_layout import (DEFAULT_SCENE_BOX, ConversionError, Log, add_pairs, box_exit_points, check_principal_point,
+                         covisibility_pairs, jsonable, place_file, report, staged_output, validate_written, write_meta)
 
 #: MonoSDF's center_crop_type -> (x offset in raw pixels, scale), applied as cx -= offset; K[:2] *= scale
 CENTER_CROP_TYPES: Dict[str, Tuple[float, float]] = {
@@ -215,8 +214,7 @@ def convert_monosdf(scan_dir: Path, output: Path, copy: bool = False, center_cro
                     f"{width}x{height}); convert without this prior kind removed, or re-import the priors with "
                     f"`casa priors --data OUT --from-dir DIR`, which converts shapes")
 
-    final, out = begin_output(output, force)
-    try:
+    with staged_output(output, force) as (final, out):
         frames = []
         for i in range(n):
             frame = {"rgb_path": images[i].name, "camtoworld": c2ws[i], "intrinsics": Ks[i]}
@@ -261,16 +259,9 @@ def convert_monosdf(scan_dir: Path, output: Path, copy: bool = False, center_cro
             aabb = np.asarray(scene_box["aabb"], dtype=np.float64)
             pts = [box_exit_points(Ks[i], c2ws[i], width, height, aabb) for i in range(n)]
             rows = covisibility_pairs(Ks, c2ws, width, height, pts)
-            write_pairs(out, rows)
-            meta["pairs"] = "pairs.txt"
-            written.append(f"pairs.txt: {np.mean([len(r) for r in rows]):.1f} source views per view on average "
-                           "(co-visibility of the scene box)")
+            add_pairs(out, meta, rows, written, "co-visibility of the scene box")
         write_meta(out, meta)
         validate_written(out)
-    except BaseException:
-        abort_output(out)
-        raise
-    commit_output(out, final)
     out = final
     nxt = []
     if not depths:

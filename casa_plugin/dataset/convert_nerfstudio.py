@@ -37,9 +37,9 @@ from typing import Dict, Optional, Tuple
 
 import numpy as np
 
-from .sdf_layout import (DEFAULT_SCENE_BOX, ConversionError, Log, abort_output, begin_output, box_exit_points,
-                         check_principal_point, commit_output, covisibility_pairs, intrinsics4, jsonable,
-                         pixel_rays, report, validate_written, write_meta, write_pairs)
+from .sdf_layout import (DEFAULT_SCENE_BOX, ConversionError, Log, add_pairs, box_exit_points, check_principal_point,
+                         covisibility_pairs, intrinsics4, jsonable, pixel_rays, report, staged_output,
+                         validate_written, write_meta)
 
 CONVENTIONS = ("opengl", "opencv")
 #: sdfstudio's indoor normalisation margin (metres), used when there are no sparse points
@@ -267,8 +267,7 @@ def convert_nerfstudio(data_dir: Path, output: Path, size: Optional[Tuple[int, i
     x0, y0, cw, ch = crop_box(w_in, h_in, size)
     w_out, h_out = (cw, ch) if size is None else size
     sx, sy = w_out / cw, h_out / ch
-    final, out = begin_output(output, force)
-    try:
+    with staged_output(output, force) as (final, out):
         frames, K_out, c2w_out, depth_maps = [], [], [], []
         every = max(1, len(paths) // 10)
         for i, p in enumerate(paths):
@@ -383,16 +382,9 @@ def convert_nerfstudio(data_dir: Path, output: Path, size: Optional[Tuple[int, i
                 pts = [box_exit_points(K_out[i], c2w_out[i], w_out, h_out, aabb) for i in range(len(frames))]
                 rows = covisibility_pairs(K_out, c2w_out, w_out, h_out, pts)
                 how = "where the rays leave the scene box"
-            write_pairs(out, rows)
-            meta["pairs"] = "pairs.txt"
-            written.append(f"pairs.txt: {np.mean([len(r) for r in rows]):.1f} source views per view on average "
-                           f"(co-visibility: {how})")
+            add_pairs(out, meta, rows, written, f"co-visibility: {how}")
         write_meta(out, meta)
         validate_written(out)
-    except BaseException:
-        abort_output(out)
-        raise
-    commit_output(out, final)
     out = final
     report(log, "convert nerfstudio", out / "meta_data.json", written,
            [f"casa priors --data {out} --from-dir PRIORS_DIR      # or: --depth-normal omnidata",

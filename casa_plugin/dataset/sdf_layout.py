@@ -17,8 +17,9 @@ import json
 import math
 import os
 import shutil
+from contextlib import contextmanager
 from pathlib import Path
-from typing import Callable, Dict, List, Optional, Sequence, Tuple
+from typing import Callable, Dict, Iterator, List, Optional, Sequence, Tuple
 
 import numpy as np
 
@@ -127,6 +128,20 @@ def commit_output(stage: Path, final: Path) -> None:
 
 def abort_output(stage: Path) -> None:
     shutil.rmtree(stage, ignore_errors=True)
+
+
+@contextmanager
+def staged_output(output: Path, force: bool) -> Iterator[Tuple[Path, Path]]:
+    """``with staged_output(OUT, force) as (final, stage):`` write the dataset into ``stage``; on success
+    it is moved onto ``final`` (:func:`commit_output`), on any failure the stage is removed and ``final``
+    is as it was (:func:`begin_output` says what ``final`` may hold)."""
+    final, stage = begin_output(output, force)
+    try:
+        yield final, stage
+    except BaseException:
+        abort_output(stage)
+        raise
+    commit_output(stage, final)
 
 
 def place_file(src: Path, dst: Path, copy: bool) -> None:
@@ -263,6 +278,14 @@ def write_pairs(folder: Path, pairs: Sequence[Sequence[int]]) -> Path:
     text = "".join(" ".join(str(v) for v in [i, *row]) + "\n" for i, row in enumerate(pairs))
     atomic_write_bytes(path, text.encode())
     return path
+
+
+def add_pairs(folder: Path, meta: Dict, rows: Sequence[Sequence[int]], written: List[str], how: str) -> None:
+    """Write ``pairs.txt``, point ``meta["pairs"]`` at it and say so in ``written`` (``how``: how the
+    source views were chosen)."""
+    write_pairs(folder, rows)
+    meta["pairs"] = PAIRS_NAME
+    written.append(f"{PAIRS_NAME}: {np.mean([len(r) for r in rows]):.1f} source views per view on average ({how})")
 
 
 def validate_written(folder: Path) -> None:

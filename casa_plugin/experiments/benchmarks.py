@@ -7,6 +7,7 @@ import os
 import platform
 import time
 from pathlib import Path
+from typing import Dict, List, Tuple
 
 
 def machine() -> str:
@@ -60,3 +61,33 @@ def timed_step(harness, step: int, device: str) -> float:
     if device == "cuda":
         torch.cuda.synchronize()
     return time.perf_counter() - start
+
+
+def add_timing_arguments(parser, configs: str, iters: int = 20, warmup: int = 3) -> None:
+    """The flags every timing benchmark takes: --data (default: the `room` scene), --iters, --warmup,
+    --device (default: cuda when present) and --configs (comma-separated configuration names)."""
+    parser.add_argument("--data", type=Path)
+    parser.add_argument("--iters", type=int, default=iters)
+    parser.add_argument("--warmup", type=int, default=warmup)
+    parser.add_argument("--device", default=None)
+    parser.add_argument("--configs", default=configs)
+
+
+def interleaved_steps(harnesses: Dict[str, object], iters: int, warmup: int, device: str
+                      ) -> Tuple[Dict[str, List[float]], Dict[str, float]]:
+    """Step every harness once per step, in turn, on the same seeds (machine noise hits all alike):
+    the seconds of each step after ``warmup`` per harness, and (CUDA) each one's peak allocated MiB."""
+    import torch
+
+    times: Dict[str, List[float]] = {name: [] for name in harnesses}
+    peaks = {name: 0.0 for name in harnesses}
+    for step in range(1, warmup + iters + 1):
+        for name, harness in harnesses.items():
+            if device == "cuda":
+                torch.cuda.reset_peak_memory_stats()
+            elapsed = timed_step(harness, step, device)
+            if device == "cuda":
+                peaks[name] = max(peaks[name], torch.cuda.max_memory_allocated() / 2**20)
+            if step > warmup:
+                times[name].append(elapsed)
+    return times, peaks

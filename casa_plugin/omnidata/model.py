@@ -39,6 +39,8 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
+from casa_plugin.core.state_dicts import layout_mismatches
+
 BACKBONE = "vit_base_r50_s16_384"
 FEATURES = 256
 #: output channels per task
@@ -200,10 +202,6 @@ class DPTHybrid(nn.Module):
 
 
 # ------------------------------------------------------------------------ checkpoints
-def _format_keys(keys: List[str], limit: int = 12) -> str:
-    return ", ".join(keys[:limit]) + (f", ... ({len(keys) - limit} more)" if len(keys) > limit else "")
-
-
 def _strip(state: Mapping[str, Tensor]) -> "OrderedDict[str, Tensor]":
     """Drop DataParallel's ``module.`` and Lightning's ``model.`` prefixes (``model.pretrained.*``,
     ``model.scratch.*`` -> ``pretrained.*``, ``scratch.*``)."""
@@ -267,18 +265,8 @@ def load_omnidata(checkpoint: Union[str, Path, Mapping], task: str = "auto",
         raise OmnidataCheckpointError(f"{source} is the Omnidata {found} model, expected the {task} model")
     model = DPTHybrid(found)
     expected = model.state_dict()
-    missing = [k for k in expected if k not in state]
-    unexpected = [k for k in state if k not in expected]
-    wrong = [f"{k} {tuple(state[k].shape)} != {tuple(v.shape)}" for k, v in expected.items()
-             if k in state and tuple(state[k].shape) != tuple(v.shape)]
-    if missing or unexpected or wrong:
-        parts = []
-        if missing:
-            parts.append(f"missing keys ({len(missing)}): {_format_keys(missing)}")
-        if unexpected:
-            parts.append(f"unexpected keys ({len(unexpected)}): {_format_keys(unexpected)}")
-        if wrong:
-            parts.append(f"shape mismatches ({len(wrong)}): {_format_keys(wrong)}")
+    parts = layout_mismatches(expected, state, limit=12)
+    if parts:
         raise OmnidataCheckpointError(f"{source} does not match the Omnidata DPT-Hybrid {found} layout "
                                       f"({BACKBONE}): " + "; ".join(parts))
     model.load_state_dict(state, strict=True)
