@@ -33,17 +33,18 @@ import math
 import os
 import shutil
 import time
+from dataclasses import dataclass
 from pathlib import Path
-from typing import Dict, List, Optional, Sequence
+from typing import Dict, List, Optional, Sequence, Tuple
 
 import numpy as np
+
+from casa_plugin.dataset.sdf_layout import commit_output, jsonable
 
 from . import priors as priors_mod
 from .cameras import HFOV_DEG, Camera, sample_cameras
 from .render import ValueNoise, render_geometry, render_view
-from casa_plugin.dataset.sdf_layout import commit_output, jsonable
-
-from .scene import PRESET_LAYOUTS, gt_mesh_with_parts
+from .scene import PRESET_LAYOUTS, Primitive, SceneLayout, gt_mesh_with_parts
 
 GENERATOR_VERSION = "casa-synth 1.0"
 
@@ -209,8 +210,6 @@ def generate_dataset(output: Path, preset: str = "room", seed: int = 0, width: O
     Raises:
         SynthConfigError: bad preset/sizes/seed. DatasetExistsError: output not replaceable.
     """
-    import cv2
-
     t_start = time.perf_counter()
     log = (lambda msg: print(f"casa synth: {msg}", flush=True)) if verbose else (lambda msg: None)
     if preset not in PRESETS:
@@ -230,7 +229,7 @@ def generate_dataset(output: Path, preset: str = "room", seed: int = 0, width: O
         shutil.rmtree(tmp)
     tmp.mkdir()
     try:
-        meta = _generate_into(tmp, preset, seed, width, height, num_views, log, cv2)
+        meta = _generate_into(tmp, preset, seed, width, height, num_views, log)
         commit_output(tmp, output)
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)
@@ -239,93 +238,138 @@ def generate_dataset(output: Path, preset: str = "room", seed: int = 0, width: O
     return output
 
 
-def _generate_into(folder: Path, preset: str, seed: int, width: int, height: int, num_views: int, log, cv2) -> Dict:
-    build_layout = PRESET_LAYOUTS[preset][0]
-    log(f"preset={preset} seed={seed} {width}x{height} views={num_views} -> {folder.name}")
+@dataclass
+class _Scene:
+    """A generated scene: its layout and primitives, texture noise, thin-part flags, the RNG key of
+    its streams, and the metric -> normalised map x_n = scale (x - centre)."""
 
-    # ---- 1. scene
+    layout: SceneLayout
+    prims: List[Primitive]
+    noise: ValueNoise
+    thin_ids: np.ndarray
+    key: List[int]
+    centre: np.ndarray
+    scale: float
+
+
+def _build_scene(preset: str, seed: int) -> _Scene:
     key = [seed, *PRESET_STREAM[preset]]
-    layout = build_layout(np.random.default_rng([*key, STREAM_LAYOUT]))
+    layout = PRESET_LAYOUTS[preset][0](np.random.default_rng([*key, STREAM_LAYOUT]))
     prims = layout.primitives
     for pid, prim in enumerate(prims):
         prim.parent = pid
-    noise = ValueNoise(np.random.default_rng([*key, STREAM_TEXTURE]))
-    thin_ids = np.array([p.kind == "thin" for p in prims])
-    centre = np.array([round12(x) for x in layout.room_centre])
-    scale = round12(2.0 / (1.1 * float(np.max(layout.room_extent))))
-    log(f"[1/5] scene: {len(prims)} primitives ({int(thin_ids.sum())} thin), "
-        f"room {' x '.join(f'{e:.2f}' for e in layout.room_extent)} m, scale {scale:.6f}")
+    return _Scene(layout=layout, prims=prims, noise=ValueNoise(np.random.default_rng([*key, STREAM_TEXTURE])),
+                  thin_ids=np.array([p.kind == "thin" for p in prims]), key=key,
+                  centre=np.array([round12(x) for x in layout.room_centre]),
+                  scale=round12(2.0 / (1.1 * float(np.max(layout.room_extent)))))
 
-    # ---- 2. cameras: sample in metric, record normalised (rounded), render from the record
-    raw = sample_cameras(layout, num_views, width, height, np.random.default_rng([*key, STREAM_CAMERAS]))
+
+def _cameras(scene: _Scene, num_views: int, width: int, height: int) -> Tuple[List[Camera], List[np.ndarray], float]:
+    """Cameras sampled in the metric frame, recorded normalised (rounded) and rendered from the record:
+    (cameras, normalised camtoworld matrices, focal length)."""
+    raw = sample_cameras(scene.layout, num_views, width, height, np.random.default_rng([*scene.key, STREAM_CAMERAS]))
     fx = round12(raw[0].fx)
     cams: List[Camera] = []
     c2w_norm: List[np.ndarray] = []
     for cam in raw:
         m = np.eye(4)
         m[:3, :3] = cam.R
-        m[:3, 3] = scale * (cam.C - centre)
+        m[:3, 3] = scene.scale * (cam.C - scene.centre)
         m = _round_matrix(m)
         c2w_norm.append(m)
         cams.append(Camera(width, height, fx, fx, width / 2.0, height / 2.0, m[:3, :3].copy(),
-                           m[:3, 3] / scale + centre))
+                           m[:3, 3] / scene.scale + scene.centre))
+    return cams, c2w_norm, fx
+
+
+def _write_rgb(path: Path, rgb8: np.ndarray) -> None:
+    """An (H, W, 3) uint8 RGB image as PNG (cv2 stores BGR)."""
+    import cv2
+
+    if not cv2.imwrite(str(path), cv2.cvtColor(rgb8, cv2.COLOR_RGB2BGR)):
+        raise OSError(f"could not write {path}")
+
+
+def _write_view(folder: Path, scene: _Scene, k: int, cam: Camera) -> Tuple[np.ndarray, Dict, Dict]:
+    """Render view ``k`` (GT and simulated priors) and write its files; returns (GT depth, the file names
+    of its meta_data.json frame, its record in ``casa_synth.frames``)."""
+    gt = render_view(scene.prims, cam, scene.noise, supersample=SUPERSAMPLE)
+    rng_prior = np.random.default_rng([*scene.key, STREAM_PRIOR, k])
+    prior_prims, edits = priors_mod.prior_scene(scene.prims, rng_prior)
+    prior = render_geometry(prior_prims, cam)
+    parent_ids = np.array([p.parent for p in prior_prims], dtype=np.int64)
+    pri = priors_mod.make_priors(gt, prior, parent_ids, scene.thin_ids, cam, scene.scale, rng_prior)
+
+    rng_img = np.random.default_rng([*scene.key, STREAM_IMAGE_NOISE, k])
+    rgb = np.clip(gt["rgb"] + rng_img.normal(0.0, IMAGE_NOISE_STD, gt["rgb"].shape), 0.0, 1.0)
+    stem = f"{k:06d}"
+    names = {
+        "rgb_path": f"{stem}_rgb.png",
+        "mono_depth_path": f"{stem}_depth.npy",
+        "mono_normal_path": f"{stem}_normal.npy",
+        "sensor_depth_path": f"{stem}_sensor_depth.npy",
+        "kappa_path": f"{stem}_kappa.npy",
+        "prior_error_mask_path": f"{stem}_prior_error.npy",
+        "primitive_id_path": f"{stem}_primitive_id.npy",
+        "gt_normal_path": f"{stem}_gt_normal.npy",
+    }
+    _write_rgb(folder / names["rgb_path"], np.round(rgb * 255.0).astype(np.uint8))
+    np.save(folder / names["sensor_depth_path"], (gt["depth"] * scene.scale).astype(np.float32))
+    np.save(folder / names["mono_depth_path"], pri["mono_depth"])
+    np.save(folder / names["mono_normal_path"], pri["mono_normal"])
+    np.save(folder / names["kappa_path"], pri["kappa"])
+    np.save(folder / names["prior_error_mask_path"], pri["prior_error"])
+    np.save(folder / names["primitive_id_path"], gt["ids"].astype(np.int16))
+    np.save(folder / names["gt_normal_path"], gt["normal"].transpose(2, 0, 1).astype(np.float32))
+    return gt["depth"], names, {"index": k, **pri["info"], "removed_parts": edits}
+
+
+def _write_pairs(folder: Path, cams: Sequence[Camera], depths: Sequence[np.ndarray]) -> List[List[int]]:
+    """``pairs.txt``: ``ref src1 ...`` as zero-padded frame indices, sources ranked by co-visibility."""
+    pairs = compute_pairs(cams, depths)
+    with open(folder / "pairs.txt", "w") as f:
+        for i, src in enumerate(pairs):
+            f.write(" ".join(f"{j:06d}" for j in [i] + src) + "\n")
+    return pairs
+
+
+def _write_gt_mesh(folder: Path, scene: _Scene):
+    """``gt_mesh.ply`` (metric) and its per-face part labels; returns (mesh, face -> primitive)."""
+    mesh, face_primitive = gt_mesh_with_parts(scene.prims)
+    (folder / "gt_mesh.ply").write_bytes(mesh.export(file_type="ply", encoding="binary"))
+    write_npz(folder / GT_PARTS_FILE, thin=scene.thin_ids[face_primitive], face_primitive=face_primitive,
+              primitive_names=np.array([p.name for p in scene.prims]),
+              primitive_kinds=np.array([p.kind for p in scene.prims]))
+    return mesh, face_primitive
+
+
+def _generate_into(folder: Path, preset: str, seed: int, width: int, height: int, num_views: int, log) -> Dict:
+    log(f"preset={preset} seed={seed} {width}x{height} views={num_views} -> {folder.name}")
+    scene = _build_scene(preset, seed)
+    layout, prims, thin_ids, centre, scale = scene.layout, scene.prims, scene.thin_ids, scene.centre, scene.scale
+    log(f"[1/5] scene: {len(prims)} primitives ({int(thin_ids.sum())} thin), "
+        f"room {' x '.join(f'{e:.2f}' for e in layout.room_extent)} m, scale {scale:.6f}")
+
+    cams, c2w_norm, fx = _cameras(scene, num_views, width, height)
     log(f"[2/5] cameras: {num_views} views, hfov {HFOV_DEG:.0f} deg, f = {fx:.3f} px")
 
-    # ---- 3. render GT + priors per view
     depths: List[np.ndarray] = []
     frames: List[Dict] = []
     frame_records: List[Dict] = []
     every = max(1, min(10, num_views // 4))
     intrinsics = [[fx, 0.0, width / 2.0, 0.0], [0.0, fx, height / 2.0, 0.0], [0.0, 0.0, 1.0, 0.0], [0.0, 0.0, 0.0, 1.0]]
     for k, cam in enumerate(cams):
-        gt = render_view(prims, cam, noise, supersample=SUPERSAMPLE)
-        depths.append(gt["depth"])
-        rng_prior = np.random.default_rng([*key, STREAM_PRIOR, k])
-        prior_prims, edits = priors_mod.prior_scene(prims, rng_prior)
-        prior = render_geometry(prior_prims, cam)
-        parent_ids = np.array([p.parent for p in prior_prims], dtype=np.int64)
-        pri = priors_mod.make_priors(gt, prior, parent_ids, thin_ids, cam, scale, rng_prior)
-
-        rng_img = np.random.default_rng([*key, STREAM_IMAGE_NOISE, k])
-        rgb = np.clip(gt["rgb"] + rng_img.normal(0.0, IMAGE_NOISE_STD, gt["rgb"].shape), 0.0, 1.0)
-        rgb8 = np.round(rgb * 255.0).astype(np.uint8)
-        stem = f"{k:06d}"
-        names = {
-            "rgb_path": f"{stem}_rgb.png",
-            "mono_depth_path": f"{stem}_depth.npy",
-            "mono_normal_path": f"{stem}_normal.npy",
-            "sensor_depth_path": f"{stem}_sensor_depth.npy",
-            "kappa_path": f"{stem}_kappa.npy",
-            "prior_error_mask_path": f"{stem}_prior_error.npy",
-            "primitive_id_path": f"{stem}_primitive_id.npy",
-            "gt_normal_path": f"{stem}_gt_normal.npy",
-        }
-        if not cv2.imwrite(str(folder / names["rgb_path"]), cv2.cvtColor(rgb8, cv2.COLOR_RGB2BGR)):
-            raise OSError(f"could not write {folder / names['rgb_path']}")
-        np.save(folder / names["sensor_depth_path"], (gt["depth"] * scale).astype(np.float32))
-        np.save(folder / names["mono_depth_path"], pri["mono_depth"])
-        np.save(folder / names["mono_normal_path"], pri["mono_normal"])
-        np.save(folder / names["kappa_path"], pri["kappa"])
-        np.save(folder / names["prior_error_mask_path"], pri["prior_error"])
-        np.save(folder / names["primitive_id_path"], gt["ids"].astype(np.int16))
-        np.save(folder / names["gt_normal_path"], gt["normal"].transpose(2, 0, 1).astype(np.float32))
+        depth, names, record = _write_view(folder, scene, k, cam)
+        depths.append(depth)
         frames.append({**names, "camtoworld": c2w_norm[k], "intrinsics": intrinsics})
-        frame_records.append({"index": k, **pri["info"], "removed_parts": edits})
+        frame_records.append(record)
         if (k + 1) % every == 0 or k + 1 == num_views:
             log(f"[3/5] rendered {k + 1}/{num_views} views")
 
-    # ---- 4. pairs
-    pairs = compute_pairs(cams, depths)
-    with open(folder / "pairs.txt", "w") as f:
-        for i, src in enumerate(pairs):
-            f.write(" ".join(f"{j:06d}" for j in [i] + src) + "\n")
+    pairs = _write_pairs(folder, cams, depths)
     log(f"[4/5] pairs.txt: {np.mean([len(p) for p in pairs]):.1f} sources per view on average")
 
-    # ---- 5. GT mesh (metric) and meta data
-    mesh, face_primitive = gt_mesh_with_parts(prims)
-    (folder / "gt_mesh.ply").write_bytes(mesh.export(file_type="ply", encoding="binary"))
-    write_npz(folder / GT_PARTS_FILE, thin=thin_ids[face_primitive], face_primitive=face_primitive,
-              primitive_names=np.array([p.name for p in prims]), primitive_kinds=np.array([p.kind for p in prims]))
+    mesh, face_primitive = _write_gt_mesh(folder, scene)
     log(f"[5/5] gt_mesh.ply: {len(mesh.vertices)} vertices, {len(mesh.faces)} faces (metric), "
         f"{int(thin_ids[face_primitive].sum())} on thin parts ({GT_PARTS_FILE})")
 
