@@ -128,6 +128,38 @@ def test_package_imports_go_downwards():
     assert not stale, f"fixed, remove from ALLOWED_EXCEPTIONS: {stale}"
 
 
+#: third-party packages only some layers may import: nerfstudio (the host) and matplotlib (figures)
+HOST_LAYERS = {"ns", "experiments", "cli"}
+FIGURE_LAYERS = {"evaluation", "ns", "experiments", "cli"}
+
+
+def test_the_host_and_figures_stay_in_their_layers():
+    """nerfstudio only in ns/ (and the layers above it), matplotlib only where figures are drawn: core,
+    geometry, dataset, saua and the rest read and compute without either."""
+    wrong = []
+    for path in sorted((ROOT / PACKAGE).rglob("*.py")):
+        module = module_name(path)
+        layer = layer_of(module)
+        for target, line in imports_of(path.read_text(), module, path.name == "__init__.py"):
+            top = target.split(".")[0]
+            if (top == "nerfstudio" and layer not in HOST_LAYERS) or (top == "matplotlib" and layer not in FIGURE_LAYERS):
+                wrong.append(f"{path.relative_to(ROOT)}:{line}: {module} ({layer}) imports {top}")
+    assert not wrong, "\n".join(sorted(set(wrong)))
+
+
+def test_light_modules_import_without_torch_or_the_host():
+    """The package root, the dataset layer, the SAUA cache and the geometry types load without torch or
+    nerfstudio (nerfstudio imports every plugin's entry points on every ns-train call)."""
+    import subprocess
+    import sys
+
+    code = ("import sys, casa_plugin, casa_plugin.dataset.frames, casa_plugin.saua, casa_plugin.geometry.camera, "
+            "casa_plugin.evaluation.run, casa_plugin.fileio, casa_plugin.experiments.stages; "
+            "print(sorted(m for m in ('torch', 'nerfstudio', 'matplotlib') if m in sys.modules))")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout
+    assert out.strip() == "[]", out
+
+
 def test_bench_never_imports_the_command_line_modules():
     files = sorted((ROOT / "bench").glob("*.py"))
     found = violations(files, importer_layer="bench")
