@@ -59,6 +59,11 @@ class _SoftplusBackward(torch.autograd.Function):
         return out_grad, out_z, None, None
 
 
+def softplus_vjp(grad: Tensor, z: Tensor, beta: float = 1.0, threshold: float = 20.0) -> Tensor:
+    """grad * softplus'(z): PyTorch's softplus_backward kernel, differentiable once more in closed form."""
+    return _SoftplusBackward.apply(grad, z, beta, threshold)
+
+
 class Softplus(nn.Module):
     """Drop-in ``nn.Softplus`` (same values and first derivative) with the explicit second derivative."""
 

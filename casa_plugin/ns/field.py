@@ -23,16 +23,19 @@ from __future__ import annotations
 
 import dataclasses
 from dataclasses import dataclass, field
-from typing import Literal, Type
+from typing import Dict, Literal, Tuple, Type
 
+import numpy as np
 import torch
-from torch import nn
+from torch import Tensor, nn
 
 from nerfstudio.field_components.encodings import HashEncoding
+from nerfstudio.cameras.rays import RaySamples
+from nerfstudio.field_components.field_heads import FieldHeadNames
 from nerfstudio.fields.sdf_field import SDFField, SDFFieldConfig
 
 from casa_plugin.core.hashgrid import HashGrid
-from casa_plugin.core.softplus import Softplus
+from casa_plugin.core.softplus import Softplus, softplus_vjp
 
 
 class _NoGridFeature(nn.Module):
@@ -147,3 +150,70 @@ class CasaSDFField(SDFField):
     def initialize_geo_layers(self) -> None:
         self.encoding = self._build_grid()
         super().initialize_geo_layers()
+
+    # ------------------------------------------------------------------ outputs from evaluated geometry
+
+    def geometry_and_gradient(self, inputs: Tensor) -> Tuple[Tensor, Tensor]:
+        """Geometry output (n, 1 + geo_feat_dim) and SDF gradient d sdf / dx (n, 3) at positions (n, 3).
+
+        The host's ``forward_geonetwork`` (the same operations, so the same values) and the gradient
+        that the host takes with ``autograd.grad(sdf, x, create_graph=True)``, with the MLP's part
+        written out: back through the layers, g <- (g * softplus'(z)) W (the skip layer's input split
+        and divided by sqrt 2 as in the forward), starting from the SDF row of the last weight instead
+        of a one-hot product with the whole output layer. Only the input encoding (identity,
+        positional encoding, hash grid through the contraction) is differentiated by autograd. The
+        result is a first-order graph in the parameters, which the loss differentiates once.
+        """
+        inputs = inputs.detach().requires_grad_(True)
+        with torch.enable_grad():
+            if self.use_grid_feature:
+                positions = (self.spatial_distortion(inputs) + 2.0) / 4.0
+                feature = self.encoding(positions)
+            else:
+                feature = torch.zeros_like(inputs[:, :1].repeat(1, self.encoding.n_output_dims))
+            encoded = torch.cat((inputs, self.position_encoding(inputs), feature), dim=-1)
+            h = encoded
+            pre_activations, weights, skip_widths = [], [], {}
+            for layer in range(0, self.num_layers - 1):
+                lin = getattr(self, "glin" + str(layer))
+                if layer in self.skip_in:
+                    skip_widths[layer] = h.shape[-1]
+                    h = torch.cat([h, encoded], 1) / np.sqrt(2)
+                h = lin(h)
+                weights.append(lin.weight)  # weight norm: the weight of this call (g v / |v|)
+                if layer < self.num_layers - 2:
+                    pre_activations.append(h)
+                    h = self.softplus(h)
+            hidden = h
+            g = weights[-1][0].expand(inputs.shape[0], -1)  # d sdf / d (last hidden activation)
+            grad_encoded = None
+            for layer in range(self.num_layers - 3, -1, -1):
+                g = softplus_vjp(g, pre_activations[layer], self.softplus.beta, self.softplus.threshold)
+                g = g @ weights[layer]
+                if layer in self.skip_in:
+                    g_skip = g[:, skip_widths[layer]:] / np.sqrt(2)
+                    grad_encoded = g_skip if grad_encoded is None else grad_encoded + g_skip
+                    g = g[:, :skip_widths[layer]] / np.sqrt(2)
+            grad_encoded = g if grad_encoded is None else grad_encoded + g
+        (gradients,) = torch.autograd.grad(encoded, inputs, grad_outputs=grad_encoded, create_graph=True)
+        return hidden, gradients
+
+    def outputs_from_geometry(self, ray_samples: RaySamples, inputs: Tensor, hidden: Tensor, gradients: Tensor,
+                              return_alphas: bool = False) -> Dict[FieldHeadNames, Tensor]:
+        """The rest of the host's ``get_outputs`` given the samples' positions (n, 3), geometry output
+        (n, 1 + geo_feat_dim) and SDF gradients (n, 3) in the order of ``ray_samples``: colour, normals,
+        NeuS alpha — the same operations on the same values as the host."""
+        if ray_samples.camera_indices is None:
+            raise AttributeError("Camera indices are not provided.")
+        camera_indices = ray_samples.camera_indices.squeeze()
+        directions_flat = ray_samples.frustums.directions.reshape(-1, 3)
+        sdf, geo_feature = torch.split(hidden, [1, self.config.geo_feat_dim], dim=-1)
+        rgb = self.get_colors(inputs, directions_flat, gradients, geo_feature, camera_indices)
+        shape = ray_samples.frustums.directions.shape[:-1]
+        rgb, sdf, gradients = rgb.view(*shape, -1), sdf.view(*shape, -1), gradients.view(*shape, -1)
+        outputs = {FieldHeadNames.RGB: rgb, FieldHeadNames.SDF: sdf,
+                   FieldHeadNames.NORMALS: torch.nn.functional.normalize(gradients, p=2, dim=-1),
+                   FieldHeadNames.GRADIENT: gradients}
+        if return_alphas:
+            outputs[FieldHeadNames.ALPHA] = self.get_alpha(ray_samples, sdf, gradients)
+        return outputs

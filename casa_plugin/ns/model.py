@@ -19,6 +19,9 @@ from typing import Dict, Iterator, Literal, Optional, Tuple, Type
 import torch
 from torch import Tensor
 
+from nerfstudio.field_components.field_heads import FieldHeadNames
+from nerfstudio.fields.sdf_field import SDFField
+from nerfstudio.model_components.ray_samplers import NeuSSampler
 from nerfstudio.models.neus import NeuSModel, NeuSModelConfig
 from nerfstudio.utils import colormaps
 from nerfstudio.utils.rich_utils import CONSOLE
@@ -65,6 +68,10 @@ class CasaMonoSDFModelConfig(NeuSModelConfig):
     """Uniform samples per ray of the NeuS sampler."""
     num_samples_importance: int = 64
     """Importance samples per ray of the NeuS sampler."""
+    reuse_upsampling_sdf: bool = True
+    """Evaluate each sample's geometry once: the NeuS up-sampler's SDF evaluations (with the graph) are
+    the field pass's (the same values and samples as the host's sampler-then-field path, one network
+    evaluation fewer for 3/4 of the samples; False = the host's path)."""
     lpips_alexnet_weights: Optional[Path] = None
     """Local torchvision AlexNet weights (alexnet-owt-7be5be79.pth) for LPIPS; without it LPIPS is
     reported as unavailable (nothing is downloaded)."""
@@ -141,8 +148,79 @@ class CasaMonoSDFModel(NeuSModel):
 
     # ------------------------------------------------------------------ rendering
 
+    def _reuses_upsampling_sdf(self) -> bool:
+        """Whether the field computes its outputs as the host's ``SDFField`` does (CALADT's does not)."""
+        field_type = type(self.field)
+        return (field_type.get_outputs is SDFField.get_outputs and field_type.get_alpha is SDFField.get_alpha
+                and type(self.sampler) is NeuSSampler)
+
+    def _sample_and_forward_reusing_sdf(self, ray_bundle) -> Dict:
+        """The host's NeuS sampling and field pass, with each sample's geometry evaluated once.
+
+        The host's up-sampler (``NeuSSampler.generate_ray_samples``) evaluates the SDF of the
+        uniform samples and of each up-sampling draw but the last without a graph, then the field
+        pass evaluates all samples again with one. Here each draw is evaluated once, with the
+        graph and its SDF gradient (``CasaSDFField.geometry_and_gradient``), in the sampler's order
+        of operations (the same random draws, the same SDF values for the up-sampling, which only
+        reads them detached), and the field pass reuses those evaluations: every draw's geometry
+        and gradient are gathered into the merged order with the sampler's own merge indices.
+        """
+        sampler = self.sampler
+        ray_samples = sampler.uniform_sampler(ray_bundle, num_samples=sampler.num_samples)
+        new_samples = ray_samples
+        inputs, hiddens, grads = [], [], []
+        order: Optional[Tensor] = None  # (R, S): each merged sample's row in the draws' concatenation
+        sdf: Optional[Tensor] = None
+        sorted_index: Optional[Tensor] = None
+        evaluated = 0
+
+        def evaluate(samples) -> Tuple[Tensor, Tensor]:
+            nonlocal evaluated
+            x = samples.frustums.get_start_positions().view(-1, 3)
+            hidden, grad = self.field.geometry_and_gradient(x)
+            inputs.append(x)
+            hiddens.append(hidden)
+            grads.append(grad)
+            count = samples.shape[-1]
+            rows = torch.arange(evaluated, evaluated + count, device=x.device).expand(samples.shape[0], -1)
+            evaluated += count
+            return hidden.view(*samples.shape, -1)[..., :1].detach(), rows
+
+        for step in range(sampler.num_upsample_steps):
+            new_sdf, rows = evaluate(new_samples)
+            if sorted_index is None:
+                sdf, order = new_sdf, rows
+            else:
+                sdf = torch.gather(torch.cat([sdf.squeeze(-1), new_sdf.squeeze(-1)], -1), 1, sorted_index).unsqueeze(-1)
+                order = torch.gather(torch.cat([order, rows], -1), 1, sorted_index)
+            alphas = sampler.rendering_sdf_with_fixed_inv_s(ray_samples, sdf.reshape(ray_samples.shape),
+                                                            inv_s=sampler.base_variance * 2**step)
+            weights = ray_samples.get_weights_and_transmittance_from_alphas(alphas[..., None], weights_only=True)
+            weights = torch.cat((weights, torch.zeros_like(weights[:, :1])), dim=1)
+            new_samples = sampler.pdf_sampler(ray_bundle, ray_samples, weights,
+                                              num_samples=sampler.num_samples_importance // sampler.num_upsample_steps)
+            ray_samples, sorted_index = sampler.merge_ray_samples(ray_bundle, ray_samples, new_samples)
+        if sorted_index is None:  # no up-sampling
+            _, order = evaluate(new_samples)
+        else:  # the last draw, which the host's sampler never evaluates
+            _, rows = evaluate(new_samples)
+            order = torch.gather(torch.cat([order, rows], -1), 1, sorted_index)
+
+        num_rays = order.shape[0]
+        flat = (order + torch.arange(num_rays, device=order.device)[:, None] * evaluated).reshape(-1)
+        per_ray = lambda tensors: torch.cat([t.reshape(num_rays, -1, t.shape[-1]) for t in tensors], 1)  # noqa: E731
+        take = lambda tensors: per_ray(tensors).reshape(num_rays * evaluated, -1).index_select(0, flat)  # noqa: E731
+        field_outputs = self.field.outputs_from_geometry(ray_samples, take(inputs), take(hiddens), take(grads),
+                                                         return_alphas=True)
+        weights, transmittance = ray_samples.get_weights_and_transmittance_from_alphas(field_outputs[FieldHeadNames.ALPHA])
+        return {"ray_samples": ray_samples, "field_outputs": field_outputs, "weights": weights,
+                "bg_transmittance": transmittance[:, -1, :]}
+
     def sample_and_forward_field(self, ray_bundle):
-        result = super().sample_and_forward_field(ray_bundle)
+        if self.config.reuse_upsampling_sdf and self._reuses_upsampling_sdf():
+            result = self._sample_and_forward_reusing_sdf(ray_bundle)
+        else:
+            result = super().sample_and_forward_field(ray_bundle)
         # expected NeuS sharpness along each ray (a diagnostic; no gradient): per-sample s when
         # the field provides it (CALADT), else the global inv_s
         weights = result["weights"].detach()
