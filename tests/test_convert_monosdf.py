@@ -60,7 +60,7 @@ def test_decompose_projection_hand_example():
 
 @pytest.mark.parametrize("crop", ["no_crop", "center_crop_for_replica"])
 def test_round_trip_cameras_priors_worldtogt(tiny_dataset, tmp_path, crop):
-    from casa_plugin.ns.data import read_meta, read_pairs
+    from casa_plugin.dataset.validate import read_meta, read_pairs
 
     orig = write_monosdf_scan(tiny_dataset, tmp_path / "scan", center_crop_type=crop)
     out = tmp_path / "converted"

@@ -98,7 +98,7 @@ def test_dataset_decodes_priors_to_world_frame(parsed, tiny_dataset):
 def test_bad_prior_is_a_clear_error(tiny_dataset, tmp_path):
     import shutil
 
-    from casa_plugin.ns.data import DataFormatError
+    from casa_plugin.dataset.validate import DataFormatError
 
     copy = tmp_path / "scene"
     shutil.copytree(tiny_dataset, copy)

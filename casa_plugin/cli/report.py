@@ -64,7 +64,7 @@ def _common(p: argparse.ArgumentParser) -> None:
 
 def _load_cache(args):
     from casa_plugin.cli import CasaError
-    from casa_plugin.ns.data import DataFormatError
+    from casa_plugin.dataset.validate import DataFormatError
     from casa_plugin.saua.cache import UncertaintyCacheError, dataset_cache
 
     try:

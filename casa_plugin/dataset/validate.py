@@ -73,7 +73,8 @@ class DataFormatError(ValueError):
     """The dataset on disk does not match the sdfstudio layout; the message says where and how to fix."""
 
 
-def _require(condition: bool, message: str) -> None:
+def require(condition: bool, message: str) -> None:
+    """Raise a DataFormatError with ``message`` unless ``condition``."""
     if not condition:
         raise DataFormatError(message)
 
@@ -93,13 +94,13 @@ def dataset_path(data_dir: Path, value, where: str, allow_external: bool, extern
     folder are followed as usual). An absolute path, or one whose ``..`` leave the root, is
     refused unless ``allow_external``; then it is appended to ``external``.
     """
-    _require(isinstance(value, str) and value.strip() != "", f"{where}: expected a file name, got {value!r}")
+    require(isinstance(value, str) and value.strip() != "", f"{where}: expected a file name, got {value!r}")
     rel = Path(value)
     root = os.path.normpath(os.path.abspath(data_dir))
     full = os.path.normpath(os.path.join(root, value))
     inside = not rel.is_absolute() and (full == root or full.startswith(root + os.sep))
     if not inside:
-        _require(allow_external, f"{where} = {value!r} points outside the dataset root {root}: move the file into "
+        require(allow_external, f"{where} = {value!r} points outside the dataset root {root}: move the file into "
                  "the dataset and use a relative path, or pass --allow-external-paths to accept it")
         if external is not None:
             external.append(f"{where} = {full}")
@@ -125,7 +126,7 @@ def npy_header(path: Path, where: str = "") -> Tuple[Tuple[int, ...], np.dtype]:
                               "save a float32 array instead")
     expected = offset + int(np.prod(shape, dtype=np.int64)) * dtype.itemsize
     size = os.path.getsize(path)
-    _require(size >= expected, f"{where}{path}: truncated .npy ({size} bytes, the header announces {expected}); "
+    require(size >= expected, f"{where}{path}: truncated .npy ({size} bytes, the header announces {expected}); "
              "the file was cut short, regenerate it")
     return tuple(int(v) for v in shape), dtype
 
@@ -148,10 +149,10 @@ def check_prior_header(path: Path, key: str, shape: Tuple[int, ...], where: str 
         raise DataFormatError(f"{at}{path}: {what} file is {suffix or 'without extension'}: unsupported, only .npy "
                               f"is read{hint}")
     file_shape, dtype = npy_header(path, at)
-    _require(dtype.kind == "f" or (key == "foreground_mask" and dtype.kind in "biu"),
+    require(dtype.kind == "f" or (key == "foreground_mask" and dtype.kind in "biu"),
              f"{at}{path}: {what} has dtype {dtype}, expected a float array (float32); convert "
              "it, e.g. array.astype(numpy.float32) in the right units")
-    _require(file_shape == tuple(shape), f"{at}{path}: {what} has shape {file_shape}, expected {tuple(shape)} "
+    require(file_shape == tuple(shape), f"{at}{path}: {what} has shape {file_shape}, expected {tuple(shape)} "
              f"(from height/width in {META_NAME})")
 
 
@@ -170,10 +171,10 @@ def load_prior(path: Path, key: str, shape: Tuple[int, ...], where: str = "") ->
     except (OSError, ValueError, EOFError) as err:
         raise DataFormatError(f"{at}{path}: cannot read the {what} ({err}); regenerate it") from None
     bad = int(np.count_nonzero(~np.isfinite(array)))
-    _require(bad == 0, f"{at}{path}: {what} has {bad} NaN/Inf values; fix or regenerate this file")
+    require(bad == 0, f"{at}{path}: {what} has {bad} NaN/Inf values; fix or regenerate this file")
     if key == "mono_normal_path":
         low = float(array.min())
-        _require(low >= NORMAL_MIN_STORED,
+        require(low >= NORMAL_MIN_STORED,
                  f"{at}{path}: {what} has values down to {low:.3f}: normals look stored in [-1, 1], but the "
                  "sdfstudio layout stores (n + 1) / 2 in [0, 1]; convert the file with (array + 1) / 2")
     return array.astype(np.float32, copy=False)
@@ -186,18 +187,18 @@ def check_camtoworld(value, where: str) -> np.ndarray:
         m = np.asarray(value, dtype=np.float64)
     except (TypeError, ValueError):
         raise DataFormatError(f"{where}: camtoworld must be a 4x4 (or 3x4) matrix of numbers") from None
-    _require(m.shape in ((4, 4), (3, 4)), f"{where}: camtoworld has shape {m.shape}, expected 4x4 (or 3x4)")
-    _require(bool(np.all(np.isfinite(m))), f"{where}: camtoworld has NaN/Inf entries; fix this pose or drop the frame")
+    require(m.shape in ((4, 4), (3, 4)), f"{where}: camtoworld has shape {m.shape}, expected 4x4 (or 3x4)")
+    require(bool(np.all(np.isfinite(m))), f"{where}: camtoworld has NaN/Inf entries; fix this pose or drop the frame")
     if m.shape == (3, 4):
         m = np.vstack([m, [0.0, 0.0, 0.0, 1.0]])
-    _require(bool(np.allclose(m[3], [0, 0, 0, 1], atol=ROTATION_TOLERANCE)),
+    require(bool(np.allclose(m[3], [0, 0, 0, 1], atol=ROTATION_TOLERANCE)),
              f"{where}: camtoworld's last row is {m[3].tolist()}, expected [0, 0, 0, 1]")
     r = m[:3, :3]
     err = float(np.max(np.abs(r @ r.T - np.eye(3))))
-    _require(err <= ROTATION_TOLERANCE, f"{where}: camtoworld's rotation is not orthonormal (max |R R^T - I| = "
+    require(err <= ROTATION_TOLERANCE, f"{where}: camtoworld's rotation is not orthonormal (max |R R^T - I| = "
              f"{err:.2g} > {ROTATION_TOLERANCE:g}); the pose must be rigid (put scale into worldtogt, not the rotation)")
     det = float(np.linalg.det(r))
-    _require(det > 0, f"{where}: camtoworld's rotation has det {det:.3f} (a reflection); check the axis convention "
+    require(det > 0, f"{where}: camtoworld's rotation has det {det:.3f} (a reflection); check the axis convention "
              "(OpenCV: x right, y down, z forward)")
     return m
 
@@ -208,12 +209,12 @@ def check_intrinsics(value, width: int, height: int, where: str) -> np.ndarray:
         k = np.asarray(value, dtype=np.float64)
     except (TypeError, ValueError):
         raise DataFormatError(f"{where}: intrinsics must be a 3x3 or 4x4 matrix of numbers") from None
-    _require(k.shape in ((3, 3), (4, 4)), f"{where}: intrinsics has shape {k.shape}, expected 3x3 or 4x4")
-    _require(bool(np.all(np.isfinite(k))), f"{where}: intrinsics has NaN/Inf entries")
+    require(k.shape in ((3, 3), (4, 4)), f"{where}: intrinsics has shape {k.shape}, expected 3x3 or 4x4")
+    require(bool(np.all(np.isfinite(k))), f"{where}: intrinsics has NaN/Inf entries")
     k = k[:3, :3]
     fx, fy, cx, cy = k[0, 0], k[1, 1], k[0, 2], k[1, 2]
-    _require(fx > 0 and fy > 0, f"{where}: intrinsics fx = {fx:g}, fy = {fy:g}; both must be > 0")
-    _require(0 <= cx <= width and 0 <= cy <= height,
+    require(fx > 0 and fy > 0, f"{where}: intrinsics fx = {fx:g}, fy = {fy:g}; both must be > 0")
+    require(0 <= cx <= width and 0 <= cy <= height,
              f"{where}: principal point (cx, cy) = ({cx:g}, {cy:g}) lies outside the {width}x{height} image; the "
              "intrinsics do not match height/width (resized or cropped images?)")
     return k
@@ -233,9 +234,9 @@ def image_size(path: Path, where: str) -> Tuple[int, int]:
 # ---------------------------------------------------------------------------- meta
 def _positive_int(meta: Dict, key: str, where: str) -> int:
     value = meta[key]
-    _require(isinstance(value, int) and not isinstance(value, bool) and value > 0,
+    require(isinstance(value, int) and not isinstance(value, bool) and value > 0,
              f"{where}: '{key}' must be a positive integer, got {value!r}")
-    _require(value <= MAX_IMAGE_SIDE, f"{where}: '{key}' = {value} exceeds {MAX_IMAGE_SIDE} pixels per side; "
+    require(value <= MAX_IMAGE_SIDE, f"{where}: '{key}' = {value} exceeds {MAX_IMAGE_SIDE} pixels per side; "
              "downscale the images (and intrinsics) first")
     return value
 
@@ -248,39 +249,39 @@ def read_meta(data_dir: Path, allow_external_paths: bool = False, check_files: b
     """
     data_dir = Path(data_dir)
     meta_path = data_dir / META_NAME
-    _require(meta_path.is_file(), f"{meta_path} not found: expected an sdfstudio-layout dataset "
+    require(meta_path.is_file(), f"{meta_path} not found: expected an sdfstudio-layout dataset "
              f"(create one with `casa synth --output {shlex.quote(str(data_dir))}`)")
     try:
         meta = json.loads(meta_path.read_text())
     except json.JSONDecodeError as err:
         raise DataFormatError(f"{meta_path} is not valid JSON: {err}") from None
-    _require(isinstance(meta, dict), f"{meta_path}: expected a JSON object at the top level")
+    require(isinstance(meta, dict), f"{meta_path}: expected a JSON object at the top level")
     for key in ("height", "width", "frames", "scene_box"):
-        _require(key in meta, f"{meta_path}: missing top-level key '{key}'")
+        require(key in meta, f"{meta_path}: missing top-level key '{key}'")
     height, width = _positive_int(meta, "height", str(meta_path)), _positive_int(meta, "width", str(meta_path))
-    _require(isinstance(meta["frames"], list) and len(meta["frames"]) > 0, f"{meta_path}: 'frames' is empty")
+    require(isinstance(meta["frames"], list) and len(meta["frames"]) > 0, f"{meta_path}: 'frames' is empty")
     model = meta.get("camera_model", "OPENCV")
-    _require(model in CAMERA_MODELS, f"{meta_path}: camera_model {model!r} unsupported; casa-data reads undistorted "
+    require(model in CAMERA_MODELS, f"{meta_path}: camera_model {model!r} unsupported; casa-data reads undistorted "
              "pinhole images (OPENCV, OPEN_CV or PINHOLE): undistort the images first")
     meta["camera_model"] = CAMERA_MODELS[model]
-    _require(isinstance(meta["scene_box"], dict), f"{meta_path}: 'scene_box' must be an object with 'aabb'")
+    require(isinstance(meta["scene_box"], dict), f"{meta_path}: 'scene_box' must be an object with 'aabb'")
     if "aabb" in meta["scene_box"]:
         aabb = np.asarray(meta["scene_box"]["aabb"], dtype=np.float64)
-        _require(aabb.shape == (2, 3) and bool(np.all(np.isfinite(aabb))) and bool(np.all(aabb[1] > aabb[0])),
+        require(aabb.shape == (2, 3) and bool(np.all(np.isfinite(aabb))) and bool(np.all(aabb[1] > aabb[0])),
                  f"{meta_path}: scene_box.aabb must be [[xmin, ymin, zmin], [xmax, ymax, zmax]] with min < max")
     if "worldtogt" in meta:
         wtg = np.asarray(meta["worldtogt"], dtype=np.float64)
-        _require(wtg.shape == (4, 4), f"{meta_path}: worldtogt is not 4x4")
-        _require(bool(np.all(np.isfinite(wtg))), f"{meta_path}: worldtogt has NaN/Inf entries")
+        require(wtg.shape == (4, 4), f"{meta_path}: worldtogt is not 4x4")
+        require(bool(np.all(np.isfinite(wtg))), f"{meta_path}: worldtogt has NaN/Inf entries")
 
     unknown_top = sorted(set(meta) - TOP_LEVEL_KEYS)
     unknown_frame: Dict[str, int] = {}
     external: List[str] = []
     for i, frame in enumerate(meta["frames"]):
         where = f"{meta_path}: frames[{i}]"
-        _require(isinstance(frame, dict), f"{where} is not an object")
+        require(isinstance(frame, dict), f"{where} is not an object")
         for key in ("rgb_path", "camtoworld", "intrinsics"):
-            _require(key in frame, f"{where} has no '{key}'")
+            require(key in frame, f"{where} has no '{key}'")
         for key in set(frame) - FRAME_KEYS:
             unknown_frame[key] = unknown_frame.get(key, 0) + 1
         frame["camtoworld"] = check_camtoworld(frame["camtoworld"], f"{where}.camtoworld").tolist()
@@ -291,10 +292,10 @@ def read_meta(data_dir: Path, allow_external_paths: bool = False, check_files: b
             path = dataset_path(data_dir, frame[key], f"frames[{i}].{key}", allow_external_paths, external)
             if not check_files:
                 continue
-            _require(path.is_file(), f"{meta_path}: frames[{i}].{key} -> {path} does not exist")
+            require(path.is_file(), f"{meta_path}: frames[{i}].{key} -> {path} does not exist")
             if key == "rgb_path":
                 w, h = image_size(path, f"{where}.rgb_path")
-                _require((w, h) == (width, height),
+                require((w, h) == (width, height),
                          f"{where}.rgb_path: {path} is {w}x{h}, {META_NAME} says {width}x{height} (width x height); "
                          "resize the image (and scale its intrinsics), or fix height/width")
             else:
@@ -322,7 +323,7 @@ def _frame_of_name(token: str, by_name: Dict[str, int], num: int, where: str) ->
     if token in by_name:
         return by_name[token]
     stem = token.split(".")[0]
-    _require(stem.isdigit(), f"{where}: {token!r} is neither a frame index nor an image name of the dataset")
+    require(stem.isdigit(), f"{where}: {token!r} is neither a frame index nor an image name of the dataset")
     return int(stem)
 
 
@@ -353,12 +354,12 @@ def read_pairs(data_dir: Path, meta: dict, allow_external_paths: bool = False) -
     num = len(meta["frames"])
     meta_path = Path(data_dir) / META_NAME
     ascending = meta.get("pairs_sorted_ascending")
-    _require(ascending is None or isinstance(ascending, bool),
+    require(ascending is None or isinstance(ascending, bool),
              f"{meta_path}: pairs_sorted_ascending must be true or false, got {ascending!r}")
     rows: Dict[int, List[int]] = {}
     if isinstance(pairs, str):
         path = dataset_path(data_dir, pairs, "pairs", allow_external_paths)
-        _require(path.is_file(), f"{meta_path}: pairs -> {path} does not exist")
+        require(path.is_file(), f"{meta_path}: pairs -> {path} does not exist")
         by_name = {Path(f["rgb_path"]).name: i for i, f in enumerate(meta["frames"]) if isinstance(f, dict)}
         names = False
         for lineno, line in enumerate(path.read_text().splitlines(), 1):
@@ -369,14 +370,14 @@ def read_pairs(data_dir: Path, meta: dict, allow_external_paths: bool = False) -
             names = names or any(not t.lstrip("-").isdigit() for t in tokens)
             row = [_frame_of_name(t, by_name, num, where) for t in tokens]
             ref = row[0]
-            _require(0 <= ref < num, f"{where}: reference {tokens[0]!r} is not a frame of the dataset "
+            require(0 <= ref < num, f"{where}: reference {tokens[0]!r} is not a frame of the dataset "
                      f"(it has {num} frames, 0..{num - 1}); remove the line or add the frame")
-            _require(ref not in rows, f"{where}: a second row for frame {ref}; keep one line per reference view")
+            require(ref not in rows, f"{where}: a second row for frame {ref}; keep one line per reference view")
             rows[ref] = _checked_sources(row[1:], ref, num, where, tokens[1:])
         if ascending if ascending is not None else names:
             rows = {ref: src[::-1] for ref, src in rows.items()}
     elif isinstance(pairs, list):
-        _require(len(pairs) <= num, f"{meta_path}: pairs has {len(pairs)} rows for {num} frames; row i holds the "
+        require(len(pairs) <= num, f"{meta_path}: pairs has {len(pairs)} rows for {num} frames; row i holds the "
                  "sources of frame i")
         for ref, row in enumerate(pairs):
             where = f"{meta_path}: pairs[{ref}]"
@@ -390,7 +391,7 @@ def read_pairs(data_dir: Path, meta: dict, allow_external_paths: bool = False) -
             values = []
             for t in tokens:
                 ok = (isinstance(t, int) and not isinstance(t, bool)) or (isinstance(t, str) and t.lstrip("-").isdigit())
-                _require(ok, f"{where}: {t!r} is not a frame index")
+                require(ok, f"{where}: {t!r} is not a frame index")
                 values.append(int(t))
             rows[ref] = _checked_sources(values, ref, num, where, tokens)
             if ascending:
@@ -403,9 +404,9 @@ def read_pairs(data_dir: Path, meta: dict, allow_external_paths: bool = False) -
 
 def _checked_sources(values: Sequence[int], ref: int, num: int, where: str, tokens: Sequence) -> List[int]:
     for v, t in zip(values, tokens):
-        _require(0 <= v < num, f"{where}: source {t!r} is out of range (frames 0..{num - 1}); fix or drop it")
-        _require(v != ref, f"{where}: frame {ref} lists itself as a source")
-    _require(len(set(values)) == len(values), f"{where}: a source is listed twice ({list(values)})")
+        require(0 <= v < num, f"{where}: source {t!r} is out of range (frames 0..{num - 1}); fix or drop it")
+        require(v != ref, f"{where}: frame {ref} lists itself as a source")
+    require(len(set(values)) == len(values), f"{where}: a source is listed twice ({list(values)})")
     return list(values)
 
 
@@ -436,7 +437,7 @@ def camera_fingerprint(meta: dict, index: int) -> List:
 
 
 __all__ = [
-    "CAMERA_MODELS", "DataFormatError", "MAX_IMAGE_SIDE", "ROTATION_TOLERANCE", "camera_fingerprint",
-    "check_camtoworld", "check_intrinsics", "dataset_path", "load_prior", "npy_header", "read_meta", "read_pairs",
-    "validate_dataset",
+    "CAMERA_MODELS", "DataFormatError", "MAX_IMAGE_SIDE", "META_NAME", "ROTATION_TOLERANCE", "camera_fingerprint",
+    "check_camtoworld", "check_intrinsics", "check_prior_header", "dataset_path", "load_prior", "npy_header",
+    "read_meta", "read_pairs", "require", "validate_dataset",
 ]

@@ -28,10 +28,8 @@ from nerfstudio.data.scene_box import SceneBox
 from nerfstudio.plugins.registry_dataparser import DataParserSpecification
 
 from casa_plugin.geometry.frames import homogeneous, opencv_to_opengl_c2w
-# the validator is shared with `casa precompute` and `casa eval` (no nerfstudio there); the
-# names DataFormatError, read_meta and read_pairs stay importable from here
-from casa_plugin.dataset.validate import (DataFormatError, _require, dataset_path, load_prior,  # noqa: F401
-                                          read_meta, read_pairs)
+# the one validator of the layout, shared with `casa precompute` and `casa eval` (no nerfstudio there)
+from casa_plugin.dataset.validate import require, dataset_path, load_prior, read_meta, read_pairs
 from casa_plugin.ns.keys import PRIOR_MASK  # the batch key (importers read it from here too)
 
 
@@ -70,13 +68,13 @@ class CasaDataParser(DataParser):
         indices = list(range(num)) if split == "train" else list(range(0, num, max(1, self.config.eval_every)))
 
         if self.config.include_mono_prior:
-            _require(bool(meta.get("has_mono_prior", False)) or all(
+            require(bool(meta.get("has_mono_prior", False)) or all(
                 "mono_depth_path" in f and "mono_normal_path" in f for f in meta["frames"]),
                 f"{data_dir}/meta_data.json: include_mono_prior is on but the dataset has no mono priors; "
                 "pass --pipeline.datamanager.dataparser.include-mono-prior False or add the priors")
             for i in indices:
                 frame = meta["frames"][i]
-                _require("mono_depth_path" in frame and "mono_normal_path" in frame,
+                require("mono_depth_path" in frame and "mono_normal_path" in frame,
                          f"{data_dir}/meta_data.json: frames[{i}] lacks mono_depth_path/mono_normal_path")
 
         scale = float(self.config.scale_factor)
@@ -147,7 +145,7 @@ class CasaSDFDataset(InputDataset):
 
     def __init__(self, dataparser_outputs: DataparserOutputs, scale_factor: float = 1.0):
         super().__init__(dataparser_outputs, scale_factor)
-        _require(scale_factor == 1.0, "camera_res_scale_factor != 1 is not supported for prior maps; "
+        require(scale_factor == 1.0, "camera_res_scale_factor != 1 is not supported for prior maps; "
                  "resize the dataset instead")
         self.depth_filenames = self.metadata.get("depth_filenames")
         self.normal_filenames = self.metadata.get("normal_filenames")
