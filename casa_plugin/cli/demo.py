@@ -136,6 +136,8 @@ def run(args) -> int:
 
     _stage("5/5 evaluating against the ground-truth mesh (casa eval, ScanNet protocol)")
     from casa_plugin.cli import main as casa_main
+    from casa_plugin.evaluation.run import EvaluationError, EvaluationOptions, run_evaluation
+    from casa_plugin.synth.writer import GT_PARTS_FILE
 
     if len(mesh.faces) == 0:
         raise CasaError("the extracted mesh is empty: training failed to form a surface")
@@ -144,14 +146,15 @@ def run(args) -> int:
     if casa_main(["regions", "fit", "--gt", str(data / "gt_mesh.ply"), "--output", str(thresholds)]) != 0:
         raise CasaError("casa regions fit failed")
     metrics_path = out / "metrics.json"
-    if casa_main(["eval", "--mesh", str(mesh_path), "--gt", str(data / "gt_mesh.ply"), "--data", str(data),
-                  "--protocol", "scannet", "--cull", "frustum-depth", "--regions", str(thresholds),
-                  "--error-map", str(out / "error_map"), "--name", f"{method}: {args.row} (cpu recipe)",
-                  *(["--parts", str(data / "gt_mesh_parts.npz")] if (data / "gt_mesh_parts.npz").is_file() else []),
-                  "--output", str(metrics_path)]) != 0:
-        raise CasaError("casa eval failed")
+    parts = data / GT_PARTS_FILE
+    try:
+        evaluation = run_evaluation(EvaluationOptions(
+            mesh=mesh_path, gt=data / "gt_mesh.ply", data=data, protocol="scannet", cull="frustum-depth",
+            regions=thresholds, error_map=out / "error_map", name=f"{method}: {args.row} (cpu recipe)",
+            parts=parts if parts.is_file() else None, output=metrics_path))
+    except EvaluationError as err:
+        raise CasaError(f"evaluation failed: {err}") from None
     timings["eval_s"] = round(time.time() - t0, 1)
-    evaluation = json.loads(metrics_path.read_text())
     m = evaluation["metrics"]
     regions = evaluation.get("regions", {})
     parts = evaluation.get("parts") or {}
