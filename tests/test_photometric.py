@@ -84,14 +84,14 @@ def texture(x: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
     return 0.5 + 0.2 * torch.sin(9 * x) * torch.cos(7 * y) + 0.15 * torch.sin(23 * x + 11 * y)
 
 
-def render_wall(c2w: torch.Tensor, depth_scale: float = 1.0) -> P.View:
+def render_wall(c2w: torch.Tensor, depth_scale: float = 1.0) -> P.PhotometricImage:
     """Luma, exact z-depth and camera-frame normal of the plane z = WALL_Z seen from c2w."""
     rays = P.backproject(torch.ones(H, W), K)  # camera frame, z = 1
     dirs = rays @ c2w[:3, :3].T
     t = (WALL_Z - c2w[2, 3]) / dirs[..., 2]
     pts = c2w[:3, 3] + t[..., None] * dirs
     normal_cam = (c2w[:3, :3].T @ torch.tensor([0.0, 0.0, -1.0]))[:, None, None].expand(3, H, W).clone()
-    return P.View(texture(pts[..., 0], pts[..., 1]), t * depth_scale, K, c2w, normal_cam)
+    return P.PhotometricImage(texture(pts[..., 0], pts[..., 1]), t * depth_scale, K, c2w, normal_cam)
 
 
 @pytest.mark.parametrize("mode", ["depth", "plane"])

@@ -173,8 +173,9 @@ def rgb_to_gray(rgb: Tensor) -> Tensor:
 
 # ------------------------------------------------------------------------ geometry
 @dataclass
-class View:
-    """One image with its prior geometry, all on one device.
+class PhotometricImage:
+    """One image with its prior geometry, all on one device: the tensors the photometric warps read
+    (the camera alone is ``casa_plugin.geometry.camera.View``; this is its image, depth and normals).
 
     gray: (H, W) luma in [0, 1]; depth: (H, W) prior z-depth ALREADY aligned to the scene's
     scale (<= 0 or non-finite = unknown); K: (3, 3); c2w: (4, 4) OpenCV camera-to-world;
@@ -269,7 +270,7 @@ def _min_pool(mask: Tensor, size: int) -> Tensor:
 
 
 # --------------------------------------------------------------------- U_photo
-def warp_depth(ref: View, src: View, occlusion_tolerance: float = OCCLUSION_TOLERANCE
+def warp_depth(ref: PhotometricImage, src: PhotometricImage, occlusion_tolerance: float = OCCLUSION_TOLERANCE
                ) -> Tuple[Tensor, Tensor, Tensor]:
     """Per-pixel reprojection of the reference prior depth into ``src`` (``depth`` mode).
 
@@ -291,7 +292,8 @@ def warp_depth(ref: View, src: View, occlusion_tolerance: float = OCCLUSION_TOLE
     return warped, inside, vis
 
 
-def _ssim_depth_mode(ref: View, sources: Sequence[View], occlusion_tolerance: float) -> Tuple[Tensor, Tensor]:
+def _ssim_depth_mode(ref: PhotometricImage, sources: Sequence[PhotometricImage], occlusion_tolerance: float
+                     ) -> Tuple[Tensor, Tensor]:
     warped, inside, vis = zip(*(warp_depth(ref, src, occlusion_tolerance) for src in sources))
     scores = ssim_map(ref.gray, torch.stack(warped))
     valids = _min_pool(torch.stack(inside), PATCH_SIZE) & torch.stack(vis)
@@ -336,10 +338,10 @@ def _grid_normaliser(height: int, width: int, dtype, device) -> Tensor:
                         dtype=dtype, device=device)
 
 
-def _ssim_plane_mode(ref: View, sources: Sequence[View], occlusion_tolerance: float, chunk_pixels: int
-                     ) -> Tuple[Tensor, Tensor]:
+def _ssim_plane_mode(ref: PhotometricImage, sources: Sequence[PhotometricImage], occlusion_tolerance: float,
+                     chunk_pixels: int) -> Tuple[Tensor, Tensor]:
     if ref.normal is None:
-        raise ValueError("plane mode needs the reference view's prior normal (View.normal)")
+        raise ValueError("plane mode needs the reference view's prior normal (PhotometricImage.normal)")
     h, w = ref.depth.shape
     dev, dt = ref.depth.device, ref.depth.dtype
     r = PATCH_SIZE // 2
@@ -398,8 +400,8 @@ def _ssim_plane_mode(ref: View, sources: Sequence[View], occlusion_tolerance: fl
 
 
 def photometric_uncertainty(
-    ref: View,
-    sources: Sequence[View],
+    ref: PhotometricImage,
+    sources: Sequence[PhotometricImage],
     mode: str = "depth",
     occlusion_tolerance: float = OCCLUSION_TOLERANCE,
     chunk_pixels: int = 8192,
@@ -408,7 +410,7 @@ def photometric_uncertainty(
     """U_photo(p) = clamp(1 - max_{valid v} SSIM_v(p), 0, 1); 1 where no source view is valid.
 
     Args:
-        ref: the reference :class:`View` (aligned prior depth; ``normal`` for plane mode).
+        ref: the reference :class:`PhotometricImage` (aligned prior depth; ``normal`` for plane mode).
         sources: its source views (same device); may be empty (then U_photo = 1 everywhere).
         mode: ``"depth"`` (per-pixel reprojection) or ``"plane"`` (per-patch homography).
         occlusion_tolerance: relative slack of the occlusion test.
@@ -466,7 +468,7 @@ def box_exit_depth(K: Tensor, c2w: Tensor, height: int, width: int, aabb: Tensor
     return torch.where(t_exit > t_enter, t_exit, torch.zeros_like(t_exit))
 
 
-def covisibility_scores(views: Sequence[View], ref_index: int, stride: int = 4,
+def covisibility_scores(views: Sequence[PhotometricImage], ref_index: int, stride: int = 4,
                         occlusion_tolerance: float = OCCLUSION_TOLERANCE) -> Tensor:
     """(N,) fraction of the reference's (subsampled, valid-depth) pixels whose prior 3-D point
     is seen by each view (inside, in front, passing the occlusion test); the reference's own
@@ -490,7 +492,7 @@ def covisibility_scores(views: Sequence[View], ref_index: int, stride: int = 4,
     return out
 
 
-def rank_source_views(views: Sequence[View], num_sources: int, min_covisibility: float = 0.05,
+def rank_source_views(views: Sequence[PhotometricImage], num_sources: int, min_covisibility: float = 0.05,
                       stride: int = 4, occlusion_tolerance: float = OCCLUSION_TOLERANCE) -> List[List[int]]:
     """Per reference view, up to ``num_sources`` other views ranked by co-visibility (desc),
     keeping those with co-visibility >= ``min_covisibility``; ties broken by index."""

@@ -78,7 +78,7 @@ def dataset_frames(data_dir: Path, meta: Dict) -> List[Frame]:
 
 
 def load_view(f: Frame, shape: Tuple[int, int], meta: Dict, need_normal: bool, device):
-    """A photometric View of a frame (prior depth aligned), and how the depth was aligned."""
+    """The PhotometricImage of a frame (luma, prior depth aligned, normals), and how the depth was aligned."""
     import torch
 
     from casa_plugin.core import photometric as P
@@ -111,8 +111,8 @@ def load_view(f: Frame, shape: Tuple[int, int], meta: Dict, need_normal: bool, d
         n = torch.from_numpy(load_array(f.mono_normal, (3, h, w), "mono_normal_path",
                                             f"frames[{f.index}].mono_normal_path")) * 2.0 - 1.0
         normal = n / n.norm(dim=0, keepdim=True).clamp_min(1e-8)
-    view = P.View(P.rgb_to_gray(rgb).to(device), (depth * how["scale"]).to(device), K.to(device), c2w.to(device),
-                  None if normal is None else normal.to(device))
+    view = P.PhotometricImage(P.rgb_to_gray(rgb).to(device), (depth * how["scale"]).to(device), K.to(device),
+                              c2w.to(device), None if normal is None else normal.to(device))
     return view, how
 
 

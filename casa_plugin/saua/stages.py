@@ -218,9 +218,9 @@ def write_manifest(cache: Path, manifest: Dict, entries: Sequence[Dict]) -> None
     atomic_write_json(cache / MANIFEST_NAME, manifest)
 
 
-def compute_maps(frames: Sequence[Frame], entries: List[Dict], manifest: Dict, cache: Path, kappas: Sequence[np.ndarray],
-                 kappa_0: float, views: Views, sources: Sequence[List[int]], opts: PrecomputeOptions, log: Log
-                 ) -> Tuple[int, int]:
+def compute_maps(frames: Sequence[Frame], entries: List[Dict], manifest: Dict, cache: Path,
+                 kappas: Sequence[np.ndarray], kappa_0: float, views: Views, sources: Sequence[List[int]],
+                 opts: PrecomputeOptions, log: Log) -> Tuple[int, int]:
     """Per image: U_sem and U_photo unless cached with the same key, the manifest after each image;
     returns (images computed, images cached)."""
     import torch
@@ -347,7 +347,7 @@ def precompute(data_dir: Path, options: PrecomputeOptions, log: Optional[Log] = 
 
 
 def compute_u_photo(ref, sources: Sequence, warp: str, occlusion_tolerance: float) -> Tuple[np.ndarray, float]:
-    """U_photo (H, W) float32 of a reference ``View`` against its source ``View``s, and the
+    """U_photo (H, W) float32 of a reference ``PhotometricImage`` against its source images, and the
     fraction of its pixels with at least one valid source view."""
     from casa_plugin.core.photometric import photometric_uncertainty
 
