@@ -182,3 +182,12 @@ def test_the_rule_sees_function_level_and_relative_imports():
     found = set(imports_of(source, "casa_plugin.core.probe"))
     assert ("casa_plugin.core.sibling", 1) in found and ("casa_plugin.cli", 5) in found
     assert layer_of(_package_module("casa_plugin.cli.train.build_config")) == "cli"
+
+
+def test_every_package_folder_is_in_the_wheel():
+    """pyproject.toml lists packages by name: a new layer folder missing there would be left out of a wheel."""
+    import tomllib
+
+    listed = set(tomllib.loads((ROOT / "pyproject.toml").read_text())["tool"]["setuptools"]["packages"])
+    folders = {module_name(p) for p in (ROOT / PACKAGE).rglob("__init__.py")}
+    assert folders <= listed, f"not in pyproject.toml's packages: {sorted(folders - listed)}"
