@@ -17,18 +17,20 @@ from pathlib import Path
 
 
 def add_parser(subparsers) -> None:
+    from casa_plugin.ns.extraction import BLOCK, FRAMES, LEVELS, RESOLUTION
+
     p = subparsers.add_parser("extract-mesh", help="extract the mesh of a trained run (metric GT frame)",
                               description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--load-config", type=Path, required=True, help="config.yml of the run")
     p.add_argument("--step", type=int, default=None,
                    help="the checkpoint of this step (default: the newest readable one)")
-    p.add_argument("--resolution", type=int, default=512, help="grid points per axis (default: %(default)s)")
+    p.add_argument("--resolution", type=int, default=RESOLUTION, help="grid points per axis (default: %(default)s)")
     p.add_argument("--output", type=Path, required=True, help="output mesh (.ply)")
-    p.add_argument("--block", type=int, default=64, help="cells per block edge; memory knob (default: %(default)s)")
-    p.add_argument("--levels", type=int, default=4,
+    p.add_argument("--block", type=int, default=BLOCK, help="cells per block edge; memory knob (default: %(default)s)")
+    p.add_argument("--levels", type=int, default=LEVELS,
                    help="coarse-to-fine pyramid levels; 1 = dense grid (default: %(default)s)")
     p.add_argument("--device", default=None, help="cpu or cuda (default: cuda when available)")
-    p.add_argument("--frame", choices=["gt", "field"], default="gt",
+    p.add_argument("--frame", choices=FRAMES, default=FRAMES[0],
                    help="gt = metric ground-truth frame (default); field = the normalised frame of the SDF")
     p.add_argument("--vertex-colors", action="store_true",
                    help="colour each vertex with the colour head, viewed along -normal (casa_plugin.ns.mesh_colors)")

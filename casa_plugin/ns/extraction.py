@@ -10,9 +10,14 @@ from __future__ import annotations
 
 import time
 
+#: the extraction's defaults (``casa extract-mesh`` flags): grid points per axis, cells per block edge
+#: (the memory knob), coarse-to-fine pyramid levels (1 = dense grid)
+RESOLUTION, BLOCK, LEVELS = 512, 64, 4
+FRAMES = ("gt", "field")
 
-def extract_run_mesh(run, resolution: int, block: int = 64, frame: str = "gt", verbose: bool = True,
-                     levels: int = 4, stats=None, vertex_colors: bool = False):
+
+def extract_run_mesh(run, resolution: int, block: int = BLOCK, frame: str = FRAMES[0], verbose: bool = True,
+                     levels: int = LEVELS, stats=None, vertex_colors: bool = False):
     """Mesh (trimesh.Trimesh) of a loaded run's SDF over its scene box, in ``frame``."""
     import trimesh
 
