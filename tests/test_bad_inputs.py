@@ -237,7 +237,7 @@ def test_ns_train_refuses_a_bad_dataset_with_one_line(scene, tmp_path, capsys):
     """ns-train itself (no casa train pre-check): the trainer's setup prints the dataparser's error."""
     from nerfstudio.scripts.train import main as ns_train_main
 
-    from casa_plugin.cli.train import build_config, trainer_argv
+    from casa_plugin.experiments.stages import build_config, trainer_argv
 
     _set_c2w(3, _nan_entry)(scene)
     config = build_config("casa-monosdf", trainer_argv("casa-monosdf", "cpu", scene, tmp_path / "out", None, "run",

@@ -52,7 +52,7 @@ def test_default_is_dense_and_bad_levels_raise():
 
 @pytest.mark.slow
 def test_coarse_to_fine_equals_dense_on_trained_checkpoint(tiny_dataset, tmp_path):
-    from casa_plugin.cli.train import build_config, trainer_argv
+    from casa_plugin.experiments.stages import build_config, trainer_argv
     from casa_plugin.ns.harness import Harness
 
     steps = 30

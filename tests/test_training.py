@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 import torch
 
-from casa_plugin.cli.train import build_config, trainer_argv
+from casa_plugin.experiments.stages import build_config, trainer_argv
 
 TINY_FLAGS = [
     "--pipeline.datamanager.train-num-rays-per-batch", "256",
