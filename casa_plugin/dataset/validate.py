@@ -181,14 +181,22 @@ def load_prior(path: Path, key: str, shape: Tuple[int, ...], where: str = "") ->
 
 
 # ---------------------------------------------------------------------------- cameras
-def check_camtoworld(value, where: str) -> np.ndarray:
-    """4x4 float64 camera-to-world (3x4 completed); refuses non-finite or non-rigid ones."""
+def _finite_matrix(value, shapes, name: str, expected: str, where: str, fix: str = "") -> np.ndarray:
+    """``value`` as a float64 matrix of one of ``shapes`` with finite entries (``expected`` says the shapes
+    in the messages, ``fix`` ends the NaN/Inf one)."""
     try:
         m = np.asarray(value, dtype=np.float64)
     except (TypeError, ValueError):
-        raise DataFormatError(f"{where}: camtoworld must be a 4x4 (or 3x4) matrix of numbers") from None
-    require(m.shape in ((4, 4), (3, 4)), f"{where}: camtoworld has shape {m.shape}, expected 4x4 (or 3x4)")
-    require(bool(np.all(np.isfinite(m))), f"{where}: camtoworld has NaN/Inf entries; fix this pose or drop the frame")
+        raise DataFormatError(f"{where}: {name} must be a {expected} matrix of numbers") from None
+    require(m.shape in shapes, f"{where}: {name} has shape {m.shape}, expected {expected}")
+    require(bool(np.all(np.isfinite(m))), f"{where}: {name} has NaN/Inf entries{fix}")
+    return m
+
+
+def check_camtoworld(value, where: str) -> np.ndarray:
+    """4x4 float64 camera-to-world (3x4 completed); refuses non-finite or non-rigid ones."""
+    m = _finite_matrix(value, ((4, 4), (3, 4)), "camtoworld", "4x4 (or 3x4)", where,
+                       "; fix this pose or drop the frame")
     if m.shape == (3, 4):
         m = np.vstack([m, [0.0, 0.0, 0.0, 1.0]])
     require(bool(np.allclose(m[3], [0, 0, 0, 1], atol=ROTATION_TOLERANCE)),
@@ -205,13 +213,7 @@ def check_camtoworld(value, where: str) -> np.ndarray:
 
 def check_intrinsics(value, width: int, height: int, where: str) -> np.ndarray:
     """3x3 float64 K; refuses non-finite values, fx/fy <= 0 and a principal point outside the image."""
-    try:
-        k = np.asarray(value, dtype=np.float64)
-    except (TypeError, ValueError):
-        raise DataFormatError(f"{where}: intrinsics must be a 3x3 or 4x4 matrix of numbers") from None
-    require(k.shape in ((3, 3), (4, 4)), f"{where}: intrinsics has shape {k.shape}, expected 3x3 or 4x4")
-    require(bool(np.all(np.isfinite(k))), f"{where}: intrinsics has NaN/Inf entries")
-    k = k[:3, :3]
+    k = _finite_matrix(value, ((3, 3), (4, 4)), "intrinsics", "3x3 or 4x4", where)[:3, :3]
     fx, fy, cx, cy = k[0, 0], k[1, 1], k[0, 2], k[1, 2]
     require(fx > 0 and fy > 0, f"{where}: intrinsics fx = {fx:g}, fy = {fy:g}; both must be > 0")
     require(0 <= cx <= width and 0 <= cy <= height,
