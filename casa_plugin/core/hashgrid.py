@@ -11,9 +11,10 @@ and autograd's generic (double) backward of each of them:
 * the per-axis products coordinate x prime are formed once per axis (ceil and floor), and
   the eight corner hashes of every level are their XOR by broadcasting (2 x 2 x 2);
 * all levels and corners are read with ONE gather from the flattened table (level l's
-  rows start at l * table size), and the table's gradient is ONE scatter-add; with two
-  features per row the table is viewed as complex numbers, one element per row, which
-  makes both single-index loops;
+  rows start at l * table size), and the table's gradient is ONE scatter-add;
+* inside, tensors are feature- and corner-major with the cell (point x level) last and
+  contiguous, so that every broadcast runs along long rows (a trailing corner or feature
+  axis of size 2 makes PyTorch's CPU kernels loop over pairs);
 * the forward runs the host's order of operations (lerp along x, then y, then z, each
   ``ceil * o + floor * (1 - o)``), so the features are bit-for-bit the host's;
 * the backward is written out (trilinear weights w_c and their derivatives in the cell
@@ -38,6 +39,7 @@ from torch.autograd.function import once_differentiable
 
 #: Instant-NGP's spatial hash primes (x, y, z), as in nerfstudio's ``HashEncoding.hash_fn``.
 HASH_PRIMES = (1, 2654435761, 805459861)
+
 
 def level_scalings(num_levels: int, min_res: int, max_res: int) -> Tensor:
     """Resolution of each level, floor(min_res * b**l) with b = (max_res / min_res)**(1 / (L - 1)).
