@@ -21,9 +21,10 @@ What it changes in the host, and only that:
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 from dataclasses import dataclass, field
-from typing import Dict, Literal, Tuple, Type
+from typing import Dict, Iterator, Literal, Optional, Tuple, Type
 
 import numpy as np
 import torch
@@ -116,6 +117,7 @@ class CasaSDFField(SDFField):
         self._grid_config = config
         super().__init__(host_config, *args, **kwargs)
         self.config = config
+        self._evaluated: Optional[Tuple[Tensor, Tensor, Tensor]] = None  # see ``evaluated``
         # the host's Softplus(beta=100), same values and first derivative, with the explicit second
         # derivative that the eikonal / normal losses take every step (casa_plugin.core.softplus)
         self.softplus = Softplus(beta=self.softplus.beta, threshold=self.softplus.threshold)
@@ -197,6 +199,25 @@ class CasaSDFField(SDFField):
             grad_encoded = g if grad_encoded is None else grad_encoded + g
         (gradients,) = torch.autograd.grad(encoded, inputs, grad_outputs=grad_encoded, create_graph=True)
         return hidden, gradients
+
+    @contextlib.contextmanager
+    def evaluated(self, inputs: Tensor, hidden: Tensor, gradients: Tensor) -> Iterator[None]:
+        """While open, ``get_outputs`` (``self(ray_samples, ...)``) takes the samples' geometry from
+        here instead of evaluating it: positions (n, 3), geometry output (n, 1 + geo_feat_dim) and SDF
+        gradients (n, 3), in the order of the ray samples it is given. Subclasses that wrap
+        ``get_outputs`` (CALADT) keep their wrapping."""
+        self._evaluated = (inputs, hidden, gradients)
+        try:
+            yield
+        finally:
+            self._evaluated = None
+
+    def get_outputs(self, ray_samples: RaySamples, density_embedding: Optional[Tensor] = None,
+                    return_alphas: bool = False) -> Dict[FieldHeadNames, Tensor]:
+        evaluated = self._evaluated
+        if evaluated is None:
+            return super().get_outputs(ray_samples, density_embedding=density_embedding, return_alphas=return_alphas)
+        return self.outputs_from_geometry(ray_samples, *evaluated, return_alphas=return_alphas)
 
     def outputs_from_geometry(self, ray_samples: RaySamples, inputs: Tensor, hidden: Tensor, gradients: Tensor,
                               return_alphas: bool = False) -> Dict[FieldHeadNames, Tensor]:

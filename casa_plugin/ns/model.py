@@ -20,7 +20,6 @@ import torch
 from torch import Tensor
 
 from nerfstudio.field_components.field_heads import FieldHeadNames
-from nerfstudio.fields.sdf_field import SDFField
 from nerfstudio.model_components.ray_samplers import NeuSSampler
 from nerfstudio.models.neus import NeuSModel, NeuSModelConfig
 from nerfstudio.utils import colormaps
@@ -28,7 +27,7 @@ from nerfstudio.utils.rich_utils import CONSOLE
 
 from casa_plugin.core import priors
 from casa_plugin.ns.data import PRIOR_MASK
-from casa_plugin.ns.field import CasaSDFFieldConfig
+from casa_plugin.ns.field import CasaSDFField, CasaSDFFieldConfig
 from casa_plugin.ns.host_memory import keep_freed_memory
 
 
@@ -149,10 +148,8 @@ class CasaMonoSDFModel(NeuSModel):
     # ------------------------------------------------------------------ rendering
 
     def _reuses_upsampling_sdf(self) -> bool:
-        """Whether the field computes its outputs as the host's ``SDFField`` does (CALADT's does not)."""
-        field_type = type(self.field)
-        return (field_type.get_outputs is SDFField.get_outputs and field_type.get_alpha is SDFField.get_alpha
-                and type(self.sampler) is NeuSSampler)
+        """Whether the field takes evaluated geometry (the plugin's fields) and the sampler is the host's."""
+        return isinstance(self.field, CasaSDFField) and type(self.sampler) is NeuSSampler
 
     def _sample_and_forward_reusing_sdf(self, ray_bundle) -> Dict:
         """The host's NeuS sampling and field pass, with each sample's geometry evaluated once.
@@ -163,7 +160,9 @@ class CasaMonoSDFModel(NeuSModel):
         graph and its SDF gradient (``CasaSDFField.geometry_and_gradient``), in the sampler's order
         of operations (the same random draws, the same SDF values for the up-sampling, which only
         reads them detached), and the field pass reuses those evaluations: every draw's geometry
-        and gradient are gathered into the merged order with the sampler's own merge indices.
+        and gradient are gathered into the merged order with the sampler's own merge indices and
+        handed to the field's own ``get_outputs`` (``CasaSDFField.evaluated``), so that CALADT's
+        field, which wraps it, runs this same path.
         """
         sampler = self.sampler
         ray_samples = sampler.uniform_sampler(ray_bundle, num_samples=sampler.num_samples)
@@ -210,8 +209,8 @@ class CasaMonoSDFModel(NeuSModel):
         flat = (order + torch.arange(num_rays, device=order.device)[:, None] * evaluated).reshape(-1)
         per_ray = lambda tensors: torch.cat([t.reshape(num_rays, -1, t.shape[-1]) for t in tensors], 1)  # noqa: E731
         take = lambda tensors: per_ray(tensors).reshape(num_rays * evaluated, -1).index_select(0, flat)  # noqa: E731
-        field_outputs = self.field.outputs_from_geometry(ray_samples, take(inputs), take(hiddens), take(grads),
-                                                         return_alphas=True)
+        with self.field.evaluated(take(inputs), take(hiddens), take(grads)):
+            field_outputs = self.field(ray_samples, return_alphas=True)
         weights, transmittance = ray_samples.get_weights_and_transmittance_from_alphas(field_outputs[FieldHeadNames.ALPHA])
         return {"ray_samples": ray_samples, "field_outputs": field_outputs, "weights": weights,
                 "bg_transmittance": transmittance[:, -1, :]}
