@@ -36,8 +36,6 @@ import tempfile
 import time
 from pathlib import Path
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-from benchutil import machine, room_data, rss_mb, timed_step  # noqa: E402
 
 CONFIGS = {
     "cpu": ("cpu", []),
@@ -77,6 +75,8 @@ def samples_per_step(config) -> int:
 def measure(name: str, data: str, iters: int, warmup: int, device: str) -> dict:
     import torch
 
+    from casa_plugin.experiments.benchmarks import rss_mb, timed_step
+
     recipe, flags = CONFIGS[name]
     config, harness = build_harness(name, data, device)
     rss_setup = rss_mb()
@@ -102,8 +102,28 @@ def measure(name: str, data: str, iters: int, warmup: int, device: str) -> dict:
     return result
 
 
+def _timed_step(harness, step: int, device: str) -> float:
+    """Seconds of one harness step seeded by ``step``, CUDA-synchronised: the package's ``timed_step``,
+    restated here because a worker imports the package of a baseline revision, which may predate it."""
+    import torch
+
+    from casa_plugin.ns.harness import seed_everything
+
+    seed_everything(step)
+    if device == "cuda":
+        torch.cuda.synchronize()
+    start = time.perf_counter()
+    harness.step(step)
+    if device == "cuda":
+        torch.cuda.synchronize()
+    return time.perf_counter() - start
+
+
 def worker(name: str, data: str, device: str) -> int:
-    """Step on request: reads `step K` lines on stdin, answers `TIME seconds`; `quit` ends it."""
+    """Step on request: reads `step K` lines on stdin, answers `TIME seconds`; `quit` ends it.
+
+    Imports nothing of the package but the harness and the config builders, which every compared
+    revision has."""
     import torch
 
     import casa_plugin
@@ -117,7 +137,7 @@ def worker(name: str, data: str, device: str) -> int:
         words = line.split()
         if not words or words[0] == "quit":
             break
-        print(f"TIME {timed_step(harness, int(words[1]), device)!r}", flush=True)
+        print(f"TIME {_timed_step(harness, int(words[1]), device)!r}", flush=True)
     return 0
 
 
@@ -208,6 +228,8 @@ def main() -> int:
         return 0
     if args.iters < 10:
         parser.error("--iters must be >= 10 (median of at least 10 iterations)")
+    from casa_plugin.experiments.benchmarks import machine, room_data
+
     data = room_data(args.data)
     print(f"machine: {machine()}  device: {device}")
     if args.baseline_rev:

@@ -15,8 +15,6 @@ import sys
 import tempfile
 from pathlib import Path
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-from benchutil import machine, room_data  # noqa: E402
 
 
 def main() -> int:
@@ -32,6 +30,7 @@ def main() -> int:
     import torch
     from torch.profiler import ProfilerActivity, profile
 
+    from casa_plugin.experiments.benchmarks import machine, room_data
     from casa_plugin.experiments.stages import build_config, trainer_argv
     from casa_plugin.ns.harness import Harness, seed_everything
 
