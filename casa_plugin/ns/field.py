@@ -163,8 +163,9 @@ class CasaSDFField(SDFField):
         written out: back through the layers, g <- (g * softplus'(z)) W (the skip layer's input split
         and divided by sqrt 2 as in the forward), starting from the SDF row of the last weight instead
         of a one-hot product with the whole output layer. Only the input encoding (identity,
-        positional encoding, hash grid through the contraction) is differentiated by autograd. The
-        result is a first-order graph in the parameters, which the loss differentiates once.
+        positional encoding, hash grid through the contraction) is differentiated by autograd, so the
+        loss's backward runs through the MLP's written-out gradient once instead of through autograd's
+        backward of its backward. Used only where ``forward_geonetwork`` is the host's (see the model).
         """
         inputs = inputs.detach().requires_grad_(True)
         with torch.enable_grad():

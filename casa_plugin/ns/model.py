@@ -20,6 +20,7 @@ import torch
 from torch import Tensor
 
 from nerfstudio.field_components.field_heads import FieldHeadNames
+from nerfstudio.fields.sdf_field import SDFField
 from nerfstudio.model_components.ray_samplers import NeuSSampler
 from nerfstudio.models.neus import NeuSModel, NeuSModelConfig
 from nerfstudio.utils import colormaps
@@ -148,8 +149,10 @@ class CasaMonoSDFModel(NeuSModel):
     # ------------------------------------------------------------------ rendering
 
     def _reuses_upsampling_sdf(self) -> bool:
-        """Whether the field takes evaluated geometry (the plugin's fields) and the sampler is the host's."""
-        return isinstance(self.field, CasaSDFField) and type(self.sampler) is NeuSSampler
+        """Whether the field takes evaluated geometry (the plugin's fields, with the host's geometry
+        network, which ``geometry_and_gradient`` restates) and the sampler is the host's."""
+        return (isinstance(self.field, CasaSDFField) and type(self.sampler) is NeuSSampler
+                and type(self.field).forward_geonetwork is SDFField.forward_geonetwork)
 
     def _sample_and_forward_reusing_sdf(self, ray_bundle) -> Dict:
         """The host's NeuS sampling and field pass, with each sample's geometry evaluated once.
