@@ -1,13 +1,24 @@
-"""Shared fixtures: small synthetic datasets made by the project itself (no downloads)."""
+"""Shared fixtures: small synthetic datasets made by the project itself (no downloads), and one thread per
+subprocess that a test starts."""
 
 from __future__ import annotations
 
 import os
+import shutil
 from pathlib import Path
 
 import pytest
+import torch
 
 os.environ.setdefault("MPLBACKEND", "Agg")
+
+# Processes the tests start (`casa ablate`'s train / extract-mesh / eval, the DDP ranks, `casa` calls)
+# inherit these: one OpenMP / MKL thread each, so that a child's thread pool and this process's do not
+# compete for the same cores. torch is imported first, so this process keeps its own thread count.
+_THREADS = torch.get_num_threads()
+os.environ["OMP_NUM_THREADS"] = "1"
+os.environ["MKL_NUM_THREADS"] = "1"
+torch.set_num_threads(_THREADS)
 
 
 @pytest.fixture(scope="session")
@@ -17,4 +28,16 @@ def tiny_dataset(tmp_path_factory) -> Path:
 
     root = tmp_path_factory.mktemp("tiny") / "scene"
     generate_dataset(root, preset="tiny", seed=0)
+    return root
+
+
+@pytest.fixture(scope="session")
+def tiny_with_caches(tiny_dataset, tmp_path_factory) -> Path:
+    """A copy of `tiny` with SAUA caches from the synthetic kappa (casa precompute, 4 source views), made once
+    per test session; tests read it (a test that changes a scene works on its own copy)."""
+    from casa_plugin.cli import main as casa_main
+
+    root = tmp_path_factory.mktemp("saua") / "scene"
+    shutil.copytree(tiny_dataset, root)
+    assert casa_main(["precompute", "--data", str(root), "--kappa", "synthetic", "--source-views", "4"]) == 0
     return root

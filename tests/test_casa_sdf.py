@@ -105,19 +105,6 @@ def test_angmf_signal_without_caches_is_a_clear_error(tiny_dataset, tmp_path):
         one_step(full, 95, seed=0)
 
 
-@pytest.fixture(scope="module")
-def tiny_with_caches(tiny_dataset, tmp_path_factory):
-    """A copy of `tiny` with SAUA caches from the synthetic kappa (casa precompute)."""
-    import shutil
-
-    from casa_plugin.cli import main as casa_main
-
-    root = tmp_path_factory.mktemp("saua") / "scene"
-    shutil.copytree(tiny_dataset, root)
-    assert casa_main(["precompute", "--data", str(root), "--kappa", "synthetic", "--source-views", "4"]) == 0
-    return root
-
-
 def test_saua_weights_are_eq_saua_of_the_cached_maps(tiny_with_caches, tmp_path):
     from casa_plugin.core.saua import prior_weight
 

@@ -25,7 +25,6 @@ from __future__ import annotations
 import hashlib
 import json
 import os
-import shutil
 import signal
 import subprocess
 import sys
@@ -160,17 +159,6 @@ def main(data_dir, out_dir, probe_dir, steps, world_size):
 if __name__ == "__main__":
     main(sys.argv[1], sys.argv[2], sys.argv[3], int(sys.argv[4]), int(sys.argv[5]))
 '''
-
-
-@pytest.fixture(scope="module")
-def tiny_with_caches(tiny_dataset, tmp_path_factory):
-    """A copy of `tiny` with SAUA caches from the synthetic kappa (casa precompute)."""
-    from casa_plugin.cli import main as casa_main
-
-    root = tmp_path_factory.mktemp("saua-ddp") / "scene"
-    shutil.copytree(tiny_dataset, root)
-    assert casa_main(["precompute", "--data", str(root), "--kappa", "synthetic", "--source-views", "4"]) == 0
-    return root
 
 
 @pytest.fixture(scope="module")
