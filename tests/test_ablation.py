@@ -3,12 +3,17 @@ runs every row on `tiny` and writes well-formed tables (resumable)."""
 
 from __future__ import annotations
 
+import contextlib
 import csv
 import json
+import shlex
 import shutil
+import sys
+import traceback
 
 import pytest
 
+from casa_plugin.experiments import ablation
 from casa_plugin.experiments.ablation import TABLES, load_table
 
 
@@ -112,10 +117,31 @@ def test_every_row_parses_as_a_config():
             assert model.saua.schedule in ("uniform", "static-threshold", "inverse-uncertainty", "annealing")
 
 
-@pytest.mark.slow
-def test_ablate_all_on_tiny(tiny_dataset, tmp_path):
+def run_in_this_process(cmd, log):
+    """The runner's launcher without a new interpreter: the same ``casa`` command line, run by
+    ``casa_plugin.cli.main`` here, its output appended to the row's log; its exit code, and 1 for an
+    exception (a process that crashed). `test_curve_evaluates_intermediate_checkpoints` launches real ones."""
     from casa_plugin.cli import main as casa_main
 
+    assert cmd[:3] == [sys.executable, "-m", "casa_plugin.cli"], cmd
+    with log.open("a") as handle, contextlib.redirect_stdout(handle), contextlib.redirect_stderr(handle):
+        handle.write(f"\n$ {shlex.join(cmd)}\n")
+        try:
+            return casa_main(cmd[3:])
+        except SystemExit as stop:
+            return stop.code if isinstance(stop.code, int) else 1
+        except Exception:  # noqa: BLE001 - what a crashed subprocess would leave in its log
+            traceback.print_exc()
+            return 1
+
+
+@pytest.mark.slow
+def test_ablate_all_on_tiny(tiny_dataset, tmp_path, monkeypatch):
+    """Every row of the four tables: its command lines trained, meshed and evaluated (in this process:
+    one interpreter start instead of three per row), the tables written, and a rerun skips finished rows."""
+    from casa_plugin.cli import main as casa_main
+
+    monkeypatch.setattr(ablation, "_run", run_in_this_process)
     data = tmp_path / "scene"
     shutil.copytree(tiny_dataset, data)
     out = tmp_path / "ablation"
