@@ -42,7 +42,7 @@ import torch.nn as nn
 import torch.nn.functional as F
 from torch import Tensor
 
-from casa_plugin.core.state_dicts import layout_mismatches
+from casa_plugin.core.state_dicts import layout_mismatches, read_state_dict
 
 ENCODER_NAME = "tf_efficientnet_b5_ap"
 #: (channels) of the skip taps blocks.0, blocks.1, blocks.2, blocks.4, conv_head
@@ -226,21 +226,12 @@ def load_angmf(checkpoint: Union[str, Path, Mapping], architecture: str = "auto"
             mismatch (listed). Only the ``num_batches_tracked`` counters (unused at test time)
             may be absent.
     """
-    source = str(checkpoint) if isinstance(checkpoint, (str, Path)) else "the given state dict"
-    if isinstance(checkpoint, (str, Path)):
-        path = Path(checkpoint)
-        if not path.is_file():
-            raise AngMFCheckpointError(f"AngMF checkpoint {path} does not exist; download scannet.pt from "
-                                       "the AngMF authors (baegwangbin/surface_normal_uncertainty) and pass its path")
-        try:
-            obj = torch.load(path, map_location="cpu", weights_only=True)
-        except Exception as err:  # noqa: BLE001 - any unpickling failure is a bad checkpoint
-            raise AngMFCheckpointError(f"{path}: not a readable PyTorch checkpoint ({err})") from None
-    else:
-        obj = checkpoint
-    state = obj["model"] if isinstance(obj, Mapping) and "model" in obj else obj
-    if not isinstance(state, Mapping):
-        raise AngMFCheckpointError(f"{source}: expected {{'model': state_dict, 'iter': n}} or a state dict")
+    source, state = read_state_dict(
+        checkpoint, "model", AngMFCheckpointError,
+        missing=lambda path: (f"AngMF checkpoint {path} does not exist; download scannet.pt from the AngMF "
+                              "authors (baegwangbin/surface_normal_uncertainty) and pass its path"),
+        unreadable=lambda path, err: f"{path}: not a readable PyTorch checkpoint ({err})",
+        expected="expected {'model': state_dict, 'iter': n} or a state dict")
     state = _strip_module_prefix(state)
     arch = detect_architecture(state) if architecture == "auto" else architecture
     model = AngMF(arch)

@@ -1,9 +1,40 @@
-"""Comparing a checkpoint's tensors with a network's: which names are missing, unexpected, or of
-another shape, as one readable line per kind (for the loaders' refusals; pure, no I/O)."""
+"""Reading a checkpoint's state dict (a file, a dict holding it, or the state dict itself), and comparing
+its tensors with a network's: which names are missing, unexpected, or of another shape, as one readable
+line per kind (for the loaders' refusals)."""
 
 from __future__ import annotations
 
-from typing import Callable, List, Mapping
+from pathlib import Path
+from typing import Callable, List, Mapping, Tuple, Type, Union
+
+
+def read_state_dict(checkpoint: Union[str, Path, Mapping], key: str, error: Type[Exception],
+                    missing: Callable[[Path], str], unreadable: Callable[[Path, Exception], str],
+                    expected: str) -> Tuple[str, Mapping]:
+    """The state dict of ``checkpoint`` and how messages name it (the path, or "the given state dict").
+
+    ``checkpoint`` is a path (read on the CPU with ``torch.load(weights_only=True)``: tensors and plain
+    containers only), or what such a file holds: a dict with the state dict under ``key``, or the bare
+    state dict. Raises ``error``: ``missing(path)`` when there is no such file, ``unreadable(path, err)``
+    when ``torch.load`` refuses it, ``"<source>: <expected>"`` when what it holds is not a mapping.
+    """
+    source = str(checkpoint) if isinstance(checkpoint, (str, Path)) else "the given state dict"
+    if isinstance(checkpoint, (str, Path)):
+        import torch
+
+        path = Path(checkpoint)
+        if not path.is_file():
+            raise error(missing(path))
+        try:
+            obj = torch.load(path, map_location="cpu", weights_only=True)
+        except Exception as err:  # noqa: BLE001 - any unpickling failure is a bad or unsafe checkpoint
+            raise error(unreadable(path, err)) from None
+    else:
+        obj = checkpoint
+    state = obj[key] if isinstance(obj, Mapping) and key in obj else obj
+    if not isinstance(state, Mapping):
+        raise error(f"{source}: {expected}")
+    return source, state
 
 
 def format_keys(keys: List[str], limit: int = 20) -> str:
@@ -27,4 +58,4 @@ def layout_mismatches(expected: Mapping, state: Mapping, optional: Callable[[str
     return parts
 
 
-__all__ = ["format_keys", "layout_mismatches"]
+__all__ = ["format_keys", "layout_mismatches", "read_state_dict"]

@@ -39,7 +39,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
-from casa_plugin.core.state_dicts import layout_mismatches
+from casa_plugin.core.state_dicts import layout_mismatches, read_state_dict
 
 BACKBONE = "vit_base_r50_s16_384"
 FEATURES = 256
@@ -240,25 +240,16 @@ def load_omnidata(checkpoint: Union[str, Path, Mapping], task: str = "auto",
     Raises:
         OmnidataCheckpointError: unreadable file, missing / unexpected keys or shape mismatches (listed).
     """
-    source = str(checkpoint) if isinstance(checkpoint, (str, Path)) else "the given state dict"
-    if isinstance(checkpoint, (str, Path)):
-        path = Path(checkpoint)
-        if not path.is_file():
-            raise OmnidataCheckpointError(f"Omnidata checkpoint {path} does not exist; download "
-                                          "omnidata_dpt_depth_v2.ckpt / omnidata_dpt_normal_v2.ckpt from the Omnidata "
-                                          "authors (EPFL-VILAB/omnidata) and pass the local path")
-        try:
-            obj = torch.load(path, map_location="cpu", weights_only=True)
-        except Exception as err:  # noqa: BLE001 - any unpickling failure is a bad or unsafe checkpoint
-            raise OmnidataCheckpointError(
-                f"{path}: not readable with torch.load(weights_only=True) ({str(err).splitlines()[0]}); if it is the "
-                "official file and holds other Python objects, save its 'state_dict' alone with torch.save and "
-                "pass that file") from None
-    else:
-        obj = checkpoint
-    state = obj["state_dict"] if isinstance(obj, Mapping) and "state_dict" in obj else obj
-    if not isinstance(state, Mapping):
-        raise OmnidataCheckpointError(f"{source}: expected a Lightning checkpoint with 'state_dict' or a state dict")
+    source, state = read_state_dict(
+        checkpoint, "state_dict", OmnidataCheckpointError,
+        missing=lambda path: (f"Omnidata checkpoint {path} does not exist; download omnidata_dpt_depth_v2.ckpt / "
+                              "omnidata_dpt_normal_v2.ckpt from the Omnidata authors (EPFL-VILAB/omnidata) and pass "
+                              "the local path"),
+        unreadable=lambda path, err: (
+            f"{path}: not readable with torch.load(weights_only=True) ({str(err).splitlines()[0]}); if it is the "
+            "official file and holds other Python objects, save its 'state_dict' alone with torch.save and "
+            "pass that file"),
+        expected="expected a Lightning checkpoint with 'state_dict' or a state dict")
     state = _strip(state)
     found = detect_task(state)
     if task != "auto" and found != task:
