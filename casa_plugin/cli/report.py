@@ -155,7 +155,8 @@ def run_annealing(args: argparse.Namespace) -> int:
     fig, ax = plt.subplots(figsize=(6.4, 4.2))
     for u, pct, colour, label in ((lo, args.percentiles[0], "tab:blue", "confident"),
                                   (hi, args.percentiles[1], "tab:red", "uncertain")):
-        wgt = prior_weight(torch.full_like(taus, float(u)), taus, "annealing", args.lambda_base, args.eta, args.eps)
+        wgt = prior_weight(torch.full_like(taus, float(u)), taus, "annealing", lambda_base=args.lambda_base,
+                           eta=args.eta, eps=args.eps)
         ax.plot(taus.numpy(), wgt.numpy(), color=colour, lw=2,
                 label=rf"{label}: {pct:g}th pct. $\mathcal{{U}}_{{total}}$ = {u:.3f}")
         half = float(taus[int(torch.nonzero(wgt <= 0.5 * args.lambda_base)[0])]) if bool(

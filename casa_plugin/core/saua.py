@@ -20,6 +20,7 @@ numpy arrays (it runs once, before training, over maps read from disk).
 
 from __future__ import annotations
 
+from dataclasses import dataclass
 from typing import Iterable, Literal, Optional, Union, get_args
 
 import numpy as np
@@ -38,6 +39,18 @@ SOURCES = get_args(Source)
 LAMBDA_BASE, ETA, EPS = 0.1, 4.0, 1e-3
 #: threshold of the static-threshold schedule (the paper does not give one; 0.5 is our choice)
 THRESHOLD = 0.5
+
+
+@dataclass(frozen=True)
+class ScheduleConstants:
+    """The constants of the prior-weight schedules, by keyword in :func:`prior_weight` and :func:`prior_mass`:
+    Eq. saua's ``lambda_base``, ``eta``, ``eps`` (paper: 0.1, 4.0, 1e-3) and the static-threshold cut-off."""
+
+    lambda_base: float = LAMBDA_BASE
+    eta: float = ETA
+    eps: float = EPS
+    threshold: float = THRESHOLD
+
 
 ArrayLike = Union[Tensor, np.ndarray]
 
@@ -136,15 +149,7 @@ def fuse_uncertainty(u_sem: Optional[Tensor], u_photo: Optional[Tensor], sources
     return torch.maximum(u_sem, u_photo)
 
 
-def prior_weight(
-    u_total: Tensor,
-    tau: Union[float, Tensor],
-    schedule: str = "annealing",
-    lambda_base: float = LAMBDA_BASE,
-    eta: float = ETA,
-    eps: float = EPS,
-    threshold: float = THRESHOLD,
-) -> Tensor:
+def prior_weight(u_total: Tensor, tau: Union[float, Tensor], schedule: str = "annealing", **constants: float) -> Tensor:
     """Per-ray prior weight w_prior(r, tau) of a schedule (paper Eq. saua and the SAUA ablation).
 
     With U = U_total(r) in [0, 1] and training progress tau in [0, 1]:
@@ -163,8 +168,8 @@ def prior_weight(
         u_total: (...) fused uncertainty in [0, 1].
         tau: training progress in [0, 1] (float, or a tensor broadcastable to ``u_total``).
         schedule: one of :data:`SCHEDULES`.
-        lambda_base, eta, eps: Eq. saua's constants (paper: 0.1, 4.0, 1e-3).
-        threshold: the static-threshold cut-off.
+        constants: ``lambda_base``, ``eta``, ``eps`` (Eq. saua's constants, paper: 0.1, 4.0, 1e-3) and
+            ``threshold`` (the static-threshold cut-off), by keyword: the fields of :class:`ScheduleConstants`.
     Returns:
         (...) float tensor shaped like ``u_total``.
 
@@ -173,6 +178,7 @@ def prior_weight(
     Example (the others): U = [0.2, 0.7] -> uniform [1, 1], static-threshold [1, 0],
     inverse-uncertainty [0.8, 0.3].
     """
+    c = ScheduleConstants(**constants)
     if schedule not in SCHEDULES:
         raise ValueError(f"schedule must be one of {SCHEDULES}, got {schedule!r}")
     u = _as_float(u_total)
@@ -187,20 +193,13 @@ def prior_weight(
     if schedule == "uniform":
         return torch.ones_like(u)
     if schedule == "static-threshold":
-        return (u < threshold).to(u.dtype)
+        return (u < c.threshold).to(u.dtype)
     if schedule == "inverse-uncertainty":
         return 1.0 - u
-    return lambda_base * torch.exp(-eta * tau_t / (1.0 - u + eps))
+    return c.lambda_base * torch.exp(-c.eta * tau_t / (1.0 - u + c.eps))
 
 
-def prior_mass(
-    u_total: ArrayLike,
-    schedule: str = "annealing",
-    lambda_base: float = LAMBDA_BASE,
-    eta: float = ETA,
-    eps: float = EPS,
-    threshold: float = THRESHOLD,
-) -> float:
+def prior_mass(u_total: ArrayLike, schedule: str = "annealing", **constants: float) -> float:
     """Time-averaged prior mass M = mean over pixels r and tau in [0, 1] of w_prior(r, tau), in closed form.
 
     M is what a schedule gives the prior losses over a whole run (tau uniform in [0, 1]), so rows of
@@ -213,13 +212,14 @@ def prior_mass(
 
     Args:
         u_total: (...) fused uncertainty of every training pixel (torch or numpy), values in [0, 1].
-        schedule, lambda_base, eta, eps, threshold: as in :func:`prior_weight`.
+        schedule, constants: as in :func:`prior_weight` (``lambda_base``, ``eta``, ``eps``, ``threshold``).
     Returns:
         M as a Python float.
 
     Example (annealing, defaults): U = 0 -> 0.1 (1.001 / 4)(1 - e^(-4 / 1.001)) = 0.024565;
     U = 1 -> 0.1 (0.001 / 4)(1 - e^(-4000)) = 0.000025.
     """
+    c = ScheduleConstants(**constants)
     u = _as_float(u_total).double().reshape(-1)
     if u.numel() == 0:
         raise ValueError("prior_mass: no pixels")
@@ -228,10 +228,10 @@ def prior_mass(
     if schedule == "uniform":
         return 1.0
     if schedule == "static-threshold":
-        return float((u < threshold).double().mean())
+        return float((u < c.threshold).double().mean())
     if schedule == "inverse-uncertainty":
         return float((1.0 - u).mean())
-    return float(lambda_base) * float(_annealing_integral(u, eta, eps).mean())
+    return float(c.lambda_base) * float(_annealing_integral(u, c.eta, c.eps).mean())
 
 
 def matched_lambda_base(u_total: ArrayLike, target_mass: float, eta: float = ETA, eps: float = EPS) -> float:
