@@ -443,6 +443,31 @@ def _rotz2(yaw: float, x: float, y: float) -> Tuple[float, float]:
 SINK = 0.005
 
 
+def _table(group: str, x: float, y: float, yaw: float, top_z: float, top_half: Tuple[float, float, float],
+           leg_offset: Tuple[float, float], leg_half: float, top_material: Dict, leg_material: Dict) -> List[Primitive]:
+    """A table: its top (half extents ``top_half``) centred at height ``top_z`` and turned by ``yaw``, on four
+    square legs (half width ``leg_half``) at (+-leg_offset[0], +-leg_offset[1]) in the top's frame, from below
+    the floor to the top's mid-plane (i.e. ending strictly inside it)."""
+    parts = [_box(f"{group}/top", "planar", group, (x, y, top_z), top_half, yaw, top_material)]
+    for k, (lx, ly) in enumerate([(-1, -1), (1, -1), (-1, 1), (1, 1)]):
+        ox, oy = _rotz2(yaw, lx * leg_offset[0], ly * leg_offset[1])
+        parts.append(_box(f"{group}/leg_{k}", "thin", group, (x + ox, y + oy, 0.5 * (top_z - SINK)),
+                          (leg_half, leg_half, 0.5 * (top_z + SINK)), yaw, leg_material))
+    return parts
+
+
+def _frame_bars(group: str, x: float, y: float, z: float, hw: float, hh: float, bar: float,
+                material: Dict) -> List[Primitive]:
+    """The four square bars (half thickness ``bar``) framing a wall panel of half width ``hw`` and half
+    height ``hh`` centred at (x, y, z) on an x = const wall: left and right bars (``bar_v0``, ``bar_v1``)
+    overlap the top and bottom ones (``bar_h0``, ``bar_h1``) at the corners."""
+    parts = []
+    for k, side in enumerate((-1, 1)):
+        parts.append(_box(f"{group}/bar_v{k}", "thin", group, (x, y + side * hw, z), (bar, bar, hh + bar), 0.0, material))
+        parts.append(_box(f"{group}/bar_h{k}", "thin", group, (x, y, z + side * hh), (bar, hw + bar, bar), 0.0, material))
+    return parts
+
+
 def _chair(name: str, x: float, y: float, yaw: float, material: Dict, leg_material: Dict) -> List[Primitive]:
     """Chair whose front (+y local) faces direction ``yaw + pi/2``: seat, 4 legs, back."""
     seat_h, seat_half = 0.45, (0.21, 0.20, 0.015)
@@ -474,11 +499,7 @@ def room_layout(rng: np.random.Generator) -> SceneLayout:
                "frequency": 9.0}
     leg_mat = {"pattern": "bands", "colour": _colour(rng, [0.20, 0.18, 0.17]), "colour2": _colour(rng, [0.75, 0.72, 0.66]),
                "period": 0.10}
-    prims.append(_box("table/top", "planar", "table", (tx, ty, 0.735), (0.60, 0.35, 0.015), tyaw, top_mat))
-    for k, (lx, ly) in enumerate([(-1, -1), (1, -1), (-1, 1), (1, 1)]):
-        ox, oy = _rotz2(tyaw, lx * 0.54, ly * 0.29)
-        prims.append(_box(f"table/leg_{k}", "thin", "table", (tx + ox, ty + oy, 0.5 * (0.735 - SINK)),
-                          (0.0125, 0.0125, 0.5 * (0.735 + SINK)), tyaw, leg_mat))
+    prims += _table("table", tx, ty, tyaw, 0.735, (0.60, 0.35, 0.015), (0.54, 0.29), 0.0125, top_mat, leg_mat)
     # --- two chairs facing the table from its long sides
     chair_mat = {"pattern": "checker", "colour": _colour(rng, [0.75, 0.18, 0.12]), "colour2": _colour(rng, [0.95, 0.85, 0.55]),
                  "cell": 0.06}
@@ -514,11 +535,7 @@ def room_layout(rng: np.random.Generator) -> SceneLayout:
                   "colour3": _colour(rng, [0.85, 0.25, 0.20]), "frequency": 5.0}
     frame_mat = {"pattern": "solid_noise", "colour": _colour(rng, [0.12, 0.08, 0.05]), "amplitude": 0.2, "frequency": 30.0}
     prims.append(_box("frame/canvas", "planar", "frame", (0.017, fy, fz), (0.005, hw, hh), 0.0, canvas_mat))
-    for k, side in enumerate((-1, 1)):
-        prims.append(_box(f"frame/bar_v{k}", "thin", "frame", (0.027, fy + side * hw, fz), (0.015, 0.015, hh + 0.015), 0.0,
-                          frame_mat))
-        prims.append(_box(f"frame/bar_h{k}", "thin", "frame", (0.027, fy, fz + side * hh), (0.015, hw + 0.015, 0.015), 0.0,
-                          frame_mat))
+    prims += _frame_bars("frame", 0.027, fy, fz, hw, hh, 0.015, frame_mat)
     return SceneLayout(primitives=prims, room_min=np.zeros(3), room_max=size)
 
 
@@ -572,11 +589,7 @@ def lounge_layout(rng: np.random.Generator) -> SceneLayout:
                  "cell": 0.08}
     leg_mat = {"pattern": "bands", "colour": _colour(rng, [0.12, 0.12, 0.13]), "colour2": _colour(rng, [0.80, 0.78, 0.72]),
                "period": 0.07}
-    prims.append(_box("coffee/top", "planar", "coffee", (cx, cy, 0.41), (0.50, 0.275, 0.012), cyaw, glass_mat))
-    for k, (lx, ly) in enumerate([(-1, -1), (1, -1), (-1, 1), (1, 1)]):
-        ox, oy = _rotz2(cyaw, lx * 0.46, ly * 0.24)
-        prims.append(_box(f"coffee/leg_{k}", "thin", "coffee", (cx + ox, cy + oy, 0.5 * (0.41 - SINK)),
-                          (0.0075, 0.0075, 0.5 * (0.41 + SINK)), cyaw, leg_mat))
+    prims += _table("coffee", cx, cy, cyaw, 0.41, (0.50, 0.275, 0.012), (0.46, 0.24), 0.0075, glass_mat, leg_mat)
     # --- coat stand near the door corner: base disc, 2.4 cm pole, four 1 cm hooks
     hx, hy = 0.45 + _jit(rng, 0.03), 0.50 + _jit(rng, 0.03)
     metal = {"pattern": "bands", "colour": _colour(rng, [0.18, 0.16, 0.15]), "colour2": _colour(rng, [0.72, 0.70, 0.64]),
@@ -605,11 +618,7 @@ def lounge_layout(rng: np.random.Generator) -> SceneLayout:
     frame_mat = {"pattern": "solid_noise", "colour": _colour(rng, [0.92, 0.92, 0.90]), "amplitude": 0.1, "frequency": 25.0}
     wx = 5.0 - 0.005
     prims.append(_box("window/view", "planar", "window", (wx, wy, wz), (0.005, hw, hh), 0.0, view_mat))
-    for k, side in enumerate((-1, 1)):
-        prims.append(_box(f"window/bar_v{k}", "thin", "window", (wx - 0.02, wy + side * hw, wz), (0.012, 0.012, hh + 0.012),
-                          0.0, frame_mat))
-        prims.append(_box(f"window/bar_h{k}", "thin", "window", (wx - 0.02, wy, wz + side * hh), (0.012, hw + 0.012, 0.012),
-                          0.0, frame_mat))
+    prims += _frame_bars("window", wx - 0.02, wy, wz, hw, hh, 0.012, frame_mat)
     prims.append(_box("window/mullion_v", "thin", "window", (wx - 0.016, wy, wz), (0.008, 0.008, hh), 0.0, frame_mat))
     prims.append(_box("window/mullion_h", "thin", "window", (wx - 0.016, wy, wz), (0.008, hw, 0.008), 0.0, frame_mat))
     # --- curtain rod above the window, 1.2 cm square, 8 cm off the wall, on two brackets
