@@ -102,21 +102,19 @@ def measure(name: str, data: str, iters: int, warmup: int, device: str) -> dict:
     return result
 
 
-def _timed_step(harness, step: int, device: str) -> float:
-    """Seconds of one harness step seeded by ``step``, CUDA-synchronised: the package's ``timed_step``,
-    restated here because a worker imports the package of a baseline revision, which may predate it."""
-    import torch
+def _working_tree_timed_step():
+    """The working tree's ``casa_plugin.experiments.benchmarks.timed_step``, loaded by file path.
 
-    from casa_plugin.ns.harness import seed_everything
+    A worker of a baseline revision imports that revision's package, which may predate the
+    benchmarks module; the timing function itself (standard library at import, the harness of
+    whichever package is imported when it runs) is then the same for both trees."""
+    import importlib.util
 
-    seed_everything(step)
-    if device == "cuda":
-        torch.cuda.synchronize()
-    start = time.perf_counter()
-    harness.step(step)
-    if device == "cuda":
-        torch.cuda.synchronize()
-    return time.perf_counter() - start
+    path = Path(__file__).resolve().parents[1] / "casa_plugin" / "experiments" / "benchmarks.py"
+    spec = importlib.util.spec_from_file_location("_casa_working_tree_benchmarks", path)
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module.timed_step
 
 
 def worker(name: str, data: str, device: str) -> int:
@@ -129,6 +127,7 @@ def worker(name: str, data: str, device: str) -> int:
     import casa_plugin
 
     config, harness = build_harness(name, data, device)
+    timed_step = _working_tree_timed_step()
     info = {"package": str(Path(casa_plugin.__file__).resolve().parent), "torch_threads": torch.get_num_threads(),
             "samples_per_step": samples_per_step(config),
             "rays_per_batch": config.pipeline.datamanager.train_num_rays_per_batch}
@@ -137,7 +136,7 @@ def worker(name: str, data: str, device: str) -> int:
         words = line.split()
         if not words or words[0] == "quit":
             break
-        print(f"TIME {_timed_step(harness, int(words[1]), device)!r}", flush=True)
+        print(f"TIME {timed_step(harness, int(words[1]), device)!r}", flush=True)
     return 0
 
 
