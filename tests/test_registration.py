@@ -18,9 +18,35 @@ def _run(args, env=None, timeout=300):
     return subprocess.run(args, capture_output=True, text=True, timeout=timeout, env=env)
 
 
+def _broken_tinycudann_env(folder: Path) -> dict:
+    """An environment in which ``import tinycudann`` fails as it does without a CUDA driver."""
+    fake = folder / "tinycudann"
+    fake.mkdir(exist_ok=True)
+    (fake / "__init__.py").write_text("raise ImportError('libcuda.so.1: cannot open shared object file')\n")
+    return dict(os.environ, PYTHONPATH=f"{folder}{os.pathsep}{os.environ.get('PYTHONPATH', '')}")
+
+
 @pytest.fixture(scope="module")
-def ns_train_help():
-    return _run([str(BIN / "ns-train"), "--help"])
+def help_outputs(tmp_path_factory):
+    """The ``--help`` runs of this file, started at once (each is import-bound and single-threaded, so
+    they overlap on the cores instead of queueing): name -> CompletedProcess."""
+    env_broken = _broken_tinycudann_env(tmp_path_factory.mktemp("broken_tcnn"))
+    commands = {"ns-train": ([str(BIN / "ns-train"), "--help"], None),
+                "casa-monosdf": ([str(BIN / "ns-train"), "casa-monosdf", "--help"], None),
+                "casa-sdf": ([str(BIN / "ns-train"), "casa-sdf", "--help"], None),
+                "broken-tcnn": ([str(BIN / "ns-train"), "--help"], env_broken)}
+    procs = {name: subprocess.Popen(args, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env)
+             for name, (args, env) in commands.items()}
+    results = {}
+    for name, proc in procs.items():
+        stdout, stderr = proc.communicate(timeout=300)
+        results[name] = subprocess.CompletedProcess(proc.args, proc.returncode, stdout, stderr)
+    return results
+
+
+@pytest.fixture(scope="module")
+def ns_train_help(help_outputs):
+    return help_outputs["ns-train"]
 
 
 def test_ns_train_lists_casa_monosdf(ns_train_help):
@@ -29,8 +55,8 @@ def test_ns_train_lists_casa_monosdf(ns_train_help):
     assert "nerfacto" in ns_train_help.stdout  # the other methods are still there
 
 
-def test_method_help_documents_every_casa_option():
-    out = _run([str(BIN / "ns-train"), "casa-monosdf", "--help"])
+def test_method_help_documents_every_casa_option(help_outputs):
+    out = help_outputs["casa-monosdf"]
     assert out.returncode == 0, out.stderr
     text = " ".join(out.stdout.split())
     for flag, doc in [
@@ -57,8 +83,8 @@ def test_entry_points_are_registered():
     assert spec.config.method_name == "casa-monosdf"
 
 
-def test_casa_sdf_help_documents_caladt_and_saua():
-    out = _run([str(BIN / "ns-train"), "casa-sdf", "--help"])
+def test_casa_sdf_help_documents_caladt_and_saua(help_outputs):
+    out = help_outputs["casa-sdf"]
     assert out.returncode == 0, out.stderr
     text = re.sub(r",\s+", ",", " ".join(out.stdout.replace("│", " ").split()))  # undo the help box's wrapping
     for flag in ("--pipeline.model.caladt.lambda-h", "--pipeline.model.caladt.alpha-h", "--pipeline.model.caladt.tau-0",
@@ -84,13 +110,10 @@ def test_casa_help_lists_subcommands():
         assert sub in out.stdout
 
 
-def test_broken_tinycudann_does_not_break_ns_train(tmp_path):
+def test_broken_tinycudann_does_not_break_ns_train(tmp_path, help_outputs):
     """A tinycudann that fails to import (e.g. no CUDA driver) breaks neither ns-train nor our field."""
-    fake = tmp_path / "tinycudann"
-    fake.mkdir()
-    (fake / "__init__.py").write_text("raise ImportError('libcuda.so.1: cannot open shared object file')\n")
-    env = dict(os.environ, PYTHONPATH=f"{tmp_path}{os.pathsep}{os.environ.get('PYTHONPATH', '')}")
-    out = _run([str(BIN / "ns-train"), "--help"], env=env)
+    env = _broken_tinycudann_env(tmp_path)
+    out = help_outputs["broken-tcnn"]
     assert out.returncode == 0, out.stderr
     assert "casa-monosdf" in out.stdout and "nerfacto" in out.stdout
     code = textwrap.dedent(
