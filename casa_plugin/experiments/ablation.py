@@ -319,7 +319,7 @@ def write_table(table: Dict, statuses: Dict[str, List[Dict]], out: Path, header:
     return path
 
 
-def write_curve(table: Dict, statuses: Dict[str, List[Dict]], out: Path, header: str) -> Optional[Path]:
+def write_curve(table: Dict, statuses: Dict[str, List[Dict]], out: Path) -> Optional[Path]:
     """``OUT/<table>_curve.csv`` (every row, seed and evaluated step) and ``_curve.png`` (F-score against
     iterations, mean over seeds, one line per row); None when no run has a curve."""
     records = [{"row": row["name"], "seed": r["seed"], **point} for row in table["rows"]
@@ -348,11 +348,10 @@ def write_curve(table: Dict, statuses: Dict[str, List[Dict]], out: Path, header:
                 label=f"{name} ({seeds} seed{'s' if seeds > 1 else ''})")
     ax.set_xlabel("iterations")
     ax.set_ylabel("F-score (5 cm)")
-    ax.set_title(table["caption"], fontsize=9)
+    ax.set_title(f"{table['table']} table: F-score against iterations (mean over seeds)", fontsize=9)
     ax.grid(alpha=0.3)
     ax.legend(fontsize=8)
-    fig.text(0.01, 0.005, header[:160], fontsize=5)
-    fig.tight_layout(rect=(0, 0.03, 1, 1))
+    fig.tight_layout()
     fig.savefig(path.with_suffix(".png"), dpi=120)
     plt.close(fig)
     return path
@@ -394,7 +393,7 @@ def run_tables(names: Sequence[str], data: Path, out: Path, recipe: str, iterati
                 statuses[row["name"]] = [s for s in (_read_json(_row_dir(out, name, row["name"], seed) / "status.json")
                                                      for seed in seeds) if s is not None]
         written.append(write_table(table, statuses, out, header))
-        curve = write_curve(table, statuses, out, header)
+        curve = write_curve(table, statuses, out)
         if curve is not None:
             written.append(curve)
     return written
