@@ -30,7 +30,7 @@ from nerfstudio.plugins.registry_dataparser import DataParserSpecification
 from casa_plugin.geometry.frames import homogeneous, opencv_to_opengl_c2w
 # the one validator of the layout, shared with `casa precompute` and `casa eval` (no nerfstudio there)
 from casa_plugin.dataset.validate import require, dataset_path, load_prior, read_meta, read_pairs
-from casa_plugin.ns.keys import PRIOR_MASK  # the batch key (importers read it from here too)
+from casa_plugin.ns.keys import PRIOR_MASK
 
 
 @dataclass

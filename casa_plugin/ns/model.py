@@ -27,7 +27,7 @@ from nerfstudio.utils import colormaps
 from nerfstudio.utils.rich_utils import CONSOLE
 
 from casa_plugin.core import priors
-from casa_plugin.ns.data import PRIOR_MASK
+from casa_plugin.ns.keys import PRIOR_MASK, SHARPNESS
 from casa_plugin.ns.field import CasaSDFField, CasaSDFFieldConfig
 from casa_plugin.ns.host_memory import keep_freed_memory
 
@@ -226,7 +226,7 @@ class CasaMonoSDFModel(NeuSModel):
         # expected NeuS sharpness along each ray (a diagnostic; no gradient): per-sample s when
         # the field provides it (CALADT), else the global inv_s
         weights = result["weights"].detach()
-        per_sample = result["field_outputs"].get("sharpness")
+        per_sample = result["field_outputs"].get(SHARPNESS)
         if per_sample is None:
             inv_s = self.field.deviation_network.get_variance().detach()
             self._rendered_sharpness = torch.ones_like(weights[..., 0, :]) * inv_s
@@ -236,7 +236,7 @@ class CasaMonoSDFModel(NeuSModel):
 
     def get_outputs(self, ray_bundle) -> Dict[str, Tensor]:
         outputs = super().get_outputs(ray_bundle)
-        outputs["sharpness"] = self._rendered_sharpness  # (R, 1); shown by the viewer
+        outputs[SHARPNESS] = self._rendered_sharpness  # (R, 1); shown by the viewer
         self._rendered_sharpness = None
         return outputs
 
@@ -303,6 +303,6 @@ class CasaMonoSDFModel(NeuSModel):
             metrics.pop("lpips", None)  # unavailable is absent, never NaN
         # sharpness modulation Psi = s / inv_s - 1 in [0, 1] for lambda_H = 1 (0 = the global sharpness)
         inv_s = self.field.deviation_network.get_variance().detach()
-        psi = (outputs["sharpness"] / inv_s - 1.0).clamp(0.0, 1.0)
-        images["sharpness"] = colormaps.apply_colormap(psi, colormaps.ColormapOptions(normalize=False))
+        psi = (outputs[SHARPNESS] / inv_s - 1.0).clamp(0.0, 1.0)
+        images[SHARPNESS] = colormaps.apply_colormap(psi, colormaps.ColormapOptions(normalize=False))
         return metrics, images
