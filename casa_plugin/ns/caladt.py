@@ -57,7 +57,7 @@ class CaladtConfig:
     """Finite-difference step delta = delta_rel * R (paper: 0.01 R)."""
     xi_points: Literal["per-sample", "lattice", "per-ray"] = "per-sample"
     """Where |H_est| is evaluated: 'per-sample' = at every near-surface sample (the paper, exact); 'lattice' = exactly
-    at the corners of a sparse lattice over the scene box that near-surface samples touch, reused for
+    at the corners of a lattice over the scene box that near-surface samples touch (only those are computed), reused for
     lattice-refresh steps and interpolated trilinearly (spatially resolved, amortised); 'per-ray' = once per ray at
     its sample closest to the surface, shared by the ray's near-surface samples. See bench/caladt_overhead.py."""
     lattice_resolution: int = 64
