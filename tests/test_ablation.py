@@ -211,3 +211,13 @@ def test_curve_evaluates_intermediate_checkpoints(tiny_dataset, tmp_path):
     assert all(0.0 <= float(r["fscore"]) <= 1.0 for r in records)
     assert (out / "components_curve.png").stat().st_size > 0
     assert not list((out / "runs").rglob("curve/mesh-*.ply"))  # intermediate meshes are not kept
+
+
+def test_curve_every_must_be_positive(tiny_dataset, tmp_path, capsys):
+    from casa_plugin.cli import main as casa_main
+
+    code = casa_main(["ablate", "--table", "components", "--row", "Baseline", "--data", str(tiny_dataset),
+                      "--output", str(tmp_path / "out"), "--curve-every", "0"])
+    assert code != 0
+    assert "--curve-every must be a positive" in capsys.readouterr().err
+    assert not (tmp_path / "out").exists()  # refused before anything is written

@@ -73,6 +73,8 @@ def run(args) -> int:
     if args.data is None or not (args.data / "meta_data.json").is_file() or not (args.data / "gt_mesh.ply").is_file():
         raise CasaError(f"--data must be a dataset with meta_data.json and gt_mesh.ply (got {args.data}); "
                         "make one with `casa synth --output DIR --preset room`")
+    if args.curve_every is not None and args.curve_every < 1:
+        raise CasaError(f"--curve-every must be a positive number of steps (e.g. 500), got {args.curve_every}")
     try:
         seeds = [int(s) for s in args.seeds.split(",") if s.strip()]
     except ValueError as err:
