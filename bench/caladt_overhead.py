@@ -1,6 +1,10 @@
 """CALADT's online cost: casa-sdf with the gate fully open vs casa-monosdf, identical config.
 
     .venv/bin/python bench/caladt_overhead.py [--data DIR] [--iters 20] [--warmup 3] [--configs cpu,paper-128rays]
+        [--xi-points lattice]   (default: the training default, the lattice; e.g. per-sample,per-ray,lattice)
+
+The goal: time and memory ratios <= 1.05 for the default xi evaluation, measured with
+``--configs cpu --iters 1000`` (two refresh periods of the lattice).
 
 Time: both methods are built in ONE process and stepped alternately (base, full, base, full,
 ...) on the same batches (same seeds), so machine noise hits both alike; the time ratio is of the
@@ -81,8 +85,9 @@ def _lattice_argv(args) -> list:
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     add_timing_arguments(parser, configs="cpu,paper-128rays")
-    parser.add_argument("--xi-points", default="per-sample,per-ray",
-                        help="CALADT xi evaluation modes to measure; the last line reports the last one")
+    parser.add_argument("--xi-points", default=None,
+                        help="CALADT xi evaluation modes to measure, e.g. per-sample,per-ray,lattice (default: the "
+                             "training default, lattice); the last line reports the last one")
     parser.add_argument("--memory-iters", type=int, default=8, help="CPU memory: steps per method (default 8)")
     parser.add_argument("--lattice-resolution", type=int, default=None, help="xi lattice cells per axis")
     parser.add_argument("--lattice-refresh", type=int, default=None, help="xi lattice refresh period (steps)")
@@ -90,6 +95,14 @@ def main() -> int:
     args = parser.parse_args()
     import torch
 
+    from casa_plugin.ns.caladt import CaladtConfig
+
+    default = CaladtConfig()
+    args.xi_points = args.xi_points or default.xi_points
+    refresh = args.lattice_refresh or default.lattice_refresh
+    if "lattice" in args.xi_points.split(",") and args.iters < 2 * refresh and not args._memory:
+        print(f"note: {args.iters} iterations are less than two lattice refresh periods ({refresh} steps): the "
+              f"lattice's time ratio includes its fill-up, not only its amortised cost (use --iters {2 * refresh})")
     for flag, value in (("lattice-resolution", args.lattice_resolution), ("lattice-refresh", args.lattice_refresh)):
         if value is not None:
             LATTICE_FLAGS.extend([f"--pipeline.model.caladt.{flag}", str(value)])

@@ -43,6 +43,11 @@ def test_components_rows_match_the_paper():
     control = next(r for r in load_table("components")["rows"] if r["name"] == "+global sharpness (ours)")
     assert control["xi_constant_from"] == "+CALADT"
     assert control["flags"] == {**flags("components", "+CALADT"), "pipeline.model.caladt.signal": "constant"}
+    # the tables run the paper's exact per-sample xi, not the training default (the lattice)
+    for table in ("components", "signal"):
+        for row in load_table(table)["rows"]:
+            if row["flags"].get("pipeline.model.caladt.lambda-h") != 0.0:
+                assert row["flags"]["pipeline.model.caladt.xi-points"] == "per-sample", (table, row["name"])
 
 
 def test_baseline_and_static_threshold_rows_are_identical():

@@ -257,3 +257,32 @@ def test_lattice_matches_the_exact_xi_on_analytic_sdfs(shape, r, delta):
     rel = ((xi_lat - xi_exact).abs() / xi_exact.clamp_min(1e-6))
     assert float(rel.median()) < 0.02 and float(rel.quantile(0.95)) < 0.05, (float(rel.median()), float(rel.max()))
     assert len(lattice) < 8 * len(pts)  # corners are shared by the samples
+
+
+def test_lattice_state_round_trips_through_a_checkpoint(tmp_path):
+    """A restored lattice answers from its saved corners (no exact evaluation) and keeps its refresh
+    period; a state written for another lattice is refused and leaves the lattice empty."""
+    lattice = XiLattice(-1.0, 1.0, resolution=4, refresh_every=10)
+    lattice.begin_step(13)
+    pts = torch.tensor([[0.1, -0.3, 0.7], [0.6, 0.6, -0.2]])
+    before = lattice.lookup(pts, lambda p: torch.sigmoid(p.sum(dim=-1)))
+    torch.save({"caladt_xi_lattice": lattice.state_dict()}, tmp_path / "step.ckpt")
+    saved = torch.load(tmp_path / "step.ckpt", weights_only=True)["caladt_xi_lattice"]
+    assert saved["ids"].numel() == len(lattice) == 16 and saved["epoch"] == 1
+
+    restored = XiLattice(-1.0, 1.0, resolution=4, refresh_every=10)
+    assert restored.load_state_dict(saved)
+
+    def no_exact(p):
+        raise AssertionError("a restored corner was recomputed")
+
+    restored.begin_step(19)  # the same refresh period (10..19): nothing is cleared
+    assert torch.equal(restored.lookup(pts, no_exact), before)
+    restored.begin_step(20)
+    assert len(restored) == 0  # the next period refreshes as usual
+
+    other = XiLattice(-1.0, 1.0, resolution=8, refresh_every=10)
+    assert not other.load_state_dict(saved) and len(other) == 0
+    saved["ids"][0] = 5 ** 3
+    with pytest.raises(ValueError, match="corner ids outside"):
+        XiLattice(-1.0, 1.0, resolution=4, refresh_every=10).load_state_dict(saved)

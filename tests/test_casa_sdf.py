@@ -344,3 +344,21 @@ def test_foreground_mask_drops_the_prior_losses_where_it_is_off(tiny_dataset, tm
     lam_n = model.config.mono_normal_loss_mult
     assert torch.allclose(losses["normal_loss"], lam_n * (m * per_ray["normal_loss"]).mean())
     assert not torch.allclose(losses["normal_loss"], lam_n * per_ray["normal_loss"].mean())
+
+
+def test_curvature_normals_are_finite_at_the_contraction_origin(tiny_dataset, tmp_path):
+    """The host's scene contraction has a 0/0 autograd gradient at exactly x = 0, where a symmetric xi
+    lattice has a corner: the field's CALADT normals stay finite there (and continuous)."""
+    full = harness("casa-sdf", tiny_dataset, tmp_path)
+    field = full.pipeline.model.field
+    assert field.caladt.xi_points == "lattice" and field.xi_lattice.lo == -field.xi_lattice.hi  # a corner at 0
+    with torch.enable_grad():  # the host's own gradient is NaN there
+        x = torch.zeros(1, 3, requires_grad=True)
+        (host_grad,) = torch.autograd.grad(field.forward_geonetwork(x)[:, 0].sum(), x)
+    assert torch.isnan(host_grad).all()
+    points = torch.tensor([[0.0, 0.0, 0.0], [1e-4, -1e-4, 1e-4], [0.3, 0.1, -0.2]])
+    normals = field.normals_no_graph(points)
+    assert torch.isfinite(normals).all() and torch.allclose(normals[0], normals[1], atol=1e-2)
+    xi_mean = field.xi_statistics()["xi_mean"]
+    one_step(full, 95, seed=0)  # nothing non-finite reaches the statistics
+    assert xi_mean is None and torch.isfinite(torch.tensor(field.xi_statistics()["xi_mean"] or 0.0))

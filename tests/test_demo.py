@@ -17,6 +17,10 @@ def test_demo_trains_casa_sdf_and_reports(tmp_path):
                       "--output", str(out)]) == 0
     report = json.loads((out / "report.json").read_text())
     assert report["method"] == "casa-sdf" and report["row"] == DEMO_ROW and report["step"] == 11
+    # the row pins the paper's per-sample xi; the demo replaces it (once) with the faster lattice
+    flags = report["flags"]
+    assert flags.count("--pipeline.model.caladt.xi-points") == 1
+    assert flags[flags.index("--pipeline.model.caladt.xi-points") + 1] == "lattice"
     assert (out / "data-tiny-seed0" / "casa_uncertainty" / "manifest.json").is_file()  # SAUA caches were made
     assert 0.0 <= report["metrics_5cm"]["fscore"] <= 1.0 and "thin" in report["parts"]
     assert report["baseline_reference"] is None  # docs/results holds the room's figures, not tiny's

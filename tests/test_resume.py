@@ -40,8 +40,25 @@ def recorder(monkeypatch):
     return taus, lrs
 
 
+@pytest.fixture()
+def lattices(monkeypatch):
+    """CALADT's xi lattice (the default xi-points) as each training step begins: (corners, sum of values)."""
+    from casa_plugin.ns.caladt import CaladtSDFField
+
+    seen, set_step = {}, CaladtSDFField.set_step
+
+    def record(self, step):
+        lattice = self.xi_lattice
+        if lattice is not None and self.training:
+            seen[step] = (len(lattice), 0.0 if lattice.filled is None else float(lattice.values[lattice.filled].sum()))
+        set_step(self, step)
+
+    monkeypatch.setattr(CaladtSDFField, "set_step", record)
+    return seen
+
+
 @pytest.mark.slow
-def test_resume_continues_the_schedule_of_an_uninterrupted_run(tiny_dataset, tmp_path, recorder):
+def test_resume_continues_the_schedule_of_an_uninterrupted_run(tiny_dataset, tmp_path, recorder, lattices):
     import torch
 
     from casa_plugin.cli import main as casa_main
@@ -50,7 +67,8 @@ def test_resume_continues_the_schedule_of_an_uninterrupted_run(tiny_dataset, tmp
     out = tmp_path / "out"
     assert casa_main(["train", "--method", "casa-sdf", "--recipe", "cpu", "--data", str(tiny_dataset), "--output-dir",
                       str(out), "--experiment-name", "tiny", "--", *FLAGS]) == 0
-    full_taus, full_lrs = dict(taus), dict(lrs)
+    full_taus, full_lrs, full_lattices = dict(taus), dict(lrs), dict(lattices)
+    assert full_lattices[5][0] > 0  # the gate opened at step 3: the lattice holds corners at the checkpoint
     assert sorted(full_lrs) == list(range(12))
     assert len({v["fields"] for v in full_lrs.values()}) == 12  # the learning rate changes at every step
 
@@ -65,7 +83,10 @@ def test_resume_continues_the_schedule_of_an_uninterrupted_run(tiny_dataset, tmp
         (ckpts / name).unlink()
     taus.clear()
     lrs.clear()
+    lattices.clear()
     assert casa_main(["train", "--resume", str(run_dir)]) == 0
+    # the xi lattice survives: the resumed step 5 starts from the corners the interrupted run had after step 4
+    assert lattices[5] == full_lattices[5]
 
     assert sorted(lrs) == list(range(5, 12))  # exactly the steps that were missing
     for step in range(5, 12):

@@ -24,9 +24,10 @@ from typing import Dict, Optional
 #: the components-table row the demo trains (its flags live in configs/ablation/components.toml): the
 #: best-scoring CASA row of our study on `room` (docs/results/README.md)
 DEMO_ROW = "+CALADT"
-#: added to a CALADT row so that the demo stays within 15 minutes on 2 CPU cores: xi from the sparse
-#: lattice (exact at its corners, amortised; +7 % time) instead of at every sample (+25 %)
-DEMO_CALADT_FLAGS = ["--pipeline.model.caladt.xi-points", "lattice"]
+#: replaces the row's xi evaluation (the ablation tables pin the paper's per-sample xi) so that the demo stays
+#: within 15 minutes on 2 CPU cores: xi from the lattice (exact at its corners, amortised; +4 % time, the
+#: training default) instead of at every sample (+25 %)
+DEMO_CALADT_FLAGS = {"pipeline.model.caladt.xi-points": "lattice"}
 
 
 def add_parser(subparsers) -> None:
@@ -83,6 +84,7 @@ def run(args) -> int:
     timings["synth_s"] = round(time.time() - t0, 1)
 
     from casa_plugin.experiments.ablation import load_table
+    from casa_plugin.experiments.recipes import flags_to_argv
 
     rows = {r["name"]: r for r in load_table("components")["rows"]}
     if args.row not in rows or rows[args.row].get("xi_constant_from"):
@@ -104,8 +106,8 @@ def run(args) -> int:
     _stage(f"3/5 training {method} ({args.row}) with the cpu recipe")
     caladt_on = row["flags"].get("pipeline.model.caladt.lambda-h", 1.0) != 0.0 and \
         row["flags"].get("pipeline.model.caladt.signal", "curvature") == "curvature"
-    extra = list(row["argv"]) + (DEMO_CALADT_FLAGS if caladt_on else []) + (
-        [] if args.max_num_iterations is None else budget_flags(args.max_num_iterations))
+    flags = {**row["flags"], **(DEMO_CALADT_FLAGS if caladt_on else {})}
+    extra = flags_to_argv(flags) + ([] if args.max_num_iterations is None else budget_flags(args.max_num_iterations))
     argv = trainer_argv(method, "cpu", data, out / "runs", "demo", "run", extra)
     config = build_config(method, argv)
     config_path = config.get_base_dir() / "config.yml"

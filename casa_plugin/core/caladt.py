@@ -106,7 +106,10 @@ class XiLattice:
     quantity that changes slowly, so an exact value is reused by every sample near that corner until
     the next refresh.
 
-    Nothing here is persistent: after a checkpoint load the lattice starts empty and is recomputed
+    Checkpoints carry the filled corners and the refresh period (:meth:`state_dict`; the trainer writes
+    them beside the pipeline's state, not in it, so that checkpoints still load strictly into
+    ``casa-monosdf``): a resumed run continues with the lattice the interrupted run had. Anything
+    else that loads a field (evaluation, mesh extraction) starts with an empty lattice and fills it
     from the loaded field, which is what a refresh does anyway.
 
     Example: resolution 2 on [-1, 1]^3 has corners at -1, 0, 1 per axis; a point at (0.5, 0, 0) is half-way
@@ -139,6 +142,34 @@ class XiLattice:
         if self.epoch is not None and epoch != self.epoch:
             self.clear()
         self.epoch = epoch
+
+    def state_dict(self) -> dict:
+        """The filled corners (linear ids and values), the refresh period and the lattice's geometry: plain
+        tensors and numbers, so that it loads with ``torch.load(weights_only=True)``."""
+        if self.filled is None:
+            ids, values = torch.zeros(0, dtype=torch.long), torch.zeros(0, dtype=torch.float32)
+        else:
+            ids = self.filled.nonzero().reshape(-1)
+            values = self.values[ids]
+        return {"lo": self.lo, "hi": self.hi, "resolution": self.resolution, "refresh_every": self.refresh_every,
+                "epoch": -1 if self.epoch is None else self.epoch, "ids": ids.cpu(), "values": values.cpu()}
+
+    def load_state_dict(self, state: dict, device="cpu") -> bool:
+        """Restore :meth:`state_dict`'s corners and refresh period. False, leaving the lattice empty, when
+        ``state`` was written for another lattice (bounds, resolution or refresh period differ)."""
+        geometry = (float(state["lo"]), float(state["hi"]), int(state["resolution"]), int(state["refresh_every"]))
+        if geometry != (self.lo, self.hi, self.resolution, self.refresh_every):
+            return False
+        n = (self.resolution + 1) ** 3
+        ids = state["ids"].to(device=device, dtype=torch.long)
+        if ids.numel() and (int(ids.min()) < 0 or int(ids.max()) >= n):
+            raise ValueError(f"xi lattice state: corner ids outside [0, {n})")
+        self.values = torch.zeros(n, dtype=torch.float32, device=device)
+        self.filled = torch.zeros(n, dtype=torch.bool, device=device)
+        self.values[ids] = state["values"].to(device=device, dtype=torch.float32)
+        self.filled[ids] = True
+        self.epoch = None if int(state["epoch"]) < 0 else int(state["epoch"])
+        return True
 
     def corner_positions(self, ids: Tensor) -> Tensor:
         """(K,) linear corner ids -> (K, 3) positions."""

@@ -31,6 +31,10 @@ from casa_plugin.ns.keys import SHARPNESS, U_SEM
 from casa_plugin.ns.progress import TrainingProgress
 
 
+#: field units: how far from a point with an undefined autograd normal (the contraction's origin) it is queried
+NORMAL_NUDGE = 1e-5
+
+
 @dataclass
 class CaladtConfig:
     """CALADT: curvature-aware locally adaptive NeuS sharpness (paper defaults)."""
@@ -55,11 +59,13 @@ class CaladtConfig:
     """xi is evaluated only where |f(x)| < band_m metres (converted with the dataset's recorded scale); 0 elsewhere."""
     delta_rel: float = DELTA_REL
     """Finite-difference step delta = delta_rel * R (paper: 0.01 R)."""
-    xi_points: Literal["per-sample", "lattice", "per-ray"] = "per-sample"
-    """Where |H_est| is evaluated: 'per-sample' = at every near-surface sample (the paper, exact); 'lattice' = exactly
-    at the corners of a lattice over the scene box that near-surface samples touch (only those are computed), reused for
-    lattice-refresh steps and interpolated trilinearly (spatially resolved, amortised); 'per-ray' = once per ray at
-    its sample closest to the surface, shared by the ray's near-surface samples. See bench/caladt_overhead.py."""
+    xi_points: Literal["per-sample", "lattice", "per-ray"] = "lattice"
+    """Where |H_est| is evaluated: 'lattice' (default) = exactly at the corners of a lattice over the scene box that
+    near-surface samples touch (only those are computed), reused for lattice-refresh steps and interpolated
+    trilinearly (spatially resolved, amortised: +4 % time against +25 % for per-sample on the cpu recipe);
+    'per-sample' = at every near-surface sample (the paper's exact xi(x); the ablation tables pin it); 'per-ray' =
+    once per ray at its sample closest to the surface, shared by the ray's near-surface samples.
+    See bench/caladt_overhead.py and bench/caladt_agreement.py."""
     lattice_resolution: int = 64
     """'lattice': cells per axis of the xi lattice over the scene box (64: 3.1 cm cells in the normalised
     frame; measured in bench/caladt_overhead.py against 128)."""
@@ -173,12 +179,24 @@ class CaladtSDFField(CasaSDFField):
         return torch.zeros(num_samples, dtype=like.dtype, device=like.device)
 
     def normals_no_graph(self, points: Tensor) -> Tensor:
-        """Unit SDF normals at ``points`` (M,3): first-order autograd, no graph kept, detached."""
-        with torch.enable_grad():
-            x = points.detach().requires_grad_(True)
-            sdf = self.forward_geonetwork(x)[:, :1]
-            (grad,) = torch.autograd.grad(sdf.sum(), x, create_graph=False)
-        return torch.nn.functional.normalize(grad.detach(), dim=-1)
+        """Unit SDF normals at ``points`` (M,3): first-order autograd, no graph kept, detached.
+
+        The host's scene contraction takes a norm of x, whose autograd gradient is 0/0 = NaN at exactly
+        x = 0 (the contraction is the identity there). Random samples never sit on it, but the xi
+        lattice has a corner at the origin of a symmetric scene box: points whose gradient is not
+        finite are queried again NORMAL_NUDGE away (the normal is continuous there)."""
+        def gradient(x: Tensor) -> Tensor:
+            with torch.enable_grad():
+                x = x.detach().requires_grad_(True)
+                sdf = self.forward_geonetwork(x)[:, :1]
+                (grad,) = torch.autograd.grad(sdf.sum(), x, create_graph=False)
+            return grad.detach()
+
+        grad = gradient(points)
+        bad = ~torch.isfinite(grad).all(dim=-1)
+        if bool(bad.any()):
+            grad[bad] = gradient(points[bad] + NORMAL_NUDGE)
+        return torch.nn.functional.normalize(grad, dim=-1)
 
     def modulation(self, ray_samples: RaySamples, sdf: Tensor, gradients: Tensor) -> Tensor:
         """Psi_H per sample, shape like ``sdf`` (..., 1); a constant for autograd."""

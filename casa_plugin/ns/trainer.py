@@ -11,6 +11,9 @@
 * **Resume from the newest readable checkpoint.** ``--load-dir`` (without ``--load-step``) takes
   the newest ``step-*.ckpt`` that loads, warns about each unreadable newer one by name, and
   refuses cleanly when none is readable (exit status 2).
+* **CALADT's xi lattice is checkpointed** beside the pipeline's state (``caladt_xi_lattice``; not
+  in it, so checkpoints load strictly into ``casa-monosdf``): a resumed run continues with the
+  lattice and refresh period of the interrupted one.
 * **Setup errors are one line.** A bad dataset (``DataFormatError``), a missing or stale SAUA
   cache, a bad checkpoint: printed as one line, exit status 2, no traceback. A model that needs
   the SAUA maps (casa-sdf's schedules other than ``uniform``, CALADT's ``angmf`` signal) fails at
@@ -38,6 +41,8 @@ from nerfstudio.utils.decorators import check_main_thread
 from nerfstudio.utils.rich_utils import CONSOLE
 
 CHECKPOINT_PATTERN = re.compile(r"^step-(\d+)\.ckpt$")
+#: checkpoint entry (beside "pipeline") with CALADT's xi lattice: XiLattice.state_dict()
+XI_LATTICE_KEY = "caladt_xi_lattice"
 #: exit status of a refused input (dataset, cache, checkpoint) and of a stopped (diverged) run
 EXIT_BAD_INPUT = 2
 EXIT_NON_FINITE = 3
@@ -257,6 +262,9 @@ class CasaTrainer(Trainer):
             "schedulers": {k: v.state_dict() for (k, v) in self.optimizers.schedulers.items()},
             "scalers": self.grad_scaler.state_dict(),
         }
+        lattice = self._xi_lattice()
+        if lattice is not None:  # beside the pipeline's state: checkpoints still load strictly into casa-monosdf
+            state[XI_LATTICE_KEY] = lattice.state_dict()
         from casa_plugin.fileio import atomic_write
 
         atomic_write(ckpt_path, lambda f: torch.save(state, f))
@@ -288,7 +296,24 @@ class CasaTrainer(Trainer):
         if "schedulers" in state and self.config.load_scheduler:
             self.optimizers.load_schedulers(state["schedulers"])
         self.grad_scaler.load_state_dict(state["scalers"])
+        self._restore_xi_lattice(state.get(XI_LATTICE_KEY))
         CONSOLE.print(f"Done loading Nerfstudio checkpoint from {path}")
+
+    def _xi_lattice(self):
+        """The CALADT field's xi lattice (``xi-points lattice``), else None."""
+        return getattr(getattr(self.pipeline.model, "field", None), "xi_lattice", None)
+
+    def _restore_xi_lattice(self, saved) -> None:
+        """A resumed run continues with the lattice of the interrupted one; a checkpoint without one
+        (older, or written with another ``xi-points``) or for another lattice leaves it empty: it is then
+        filled from the loaded field, as after a refresh."""
+        lattice = self._xi_lattice()
+        if lattice is None or saved is None:
+            return
+        device = next(self.pipeline.model.parameters()).device
+        if not lattice.load_state_dict(saved, device=device):
+            CONSOLE.print("[yellow]casa: warning: the checkpoint's xi lattice has another resolution, scene box or "
+                          "refresh period than this run's; it starts empty and is refilled from the loaded field")
 
 
 def trainer_target(config) -> None:
