@@ -301,7 +301,8 @@ class CasaTrainer(Trainer):
 
     def _xi_lattice(self):
         """The CALADT field's xi lattice (``xi-points lattice``), else None."""
-        return getattr(getattr(self.pipeline.model, "field", None), "xi_lattice", None)
+        field = getattr(getattr(self.pipeline, "model", None), "field", None)
+        return getattr(field, "xi_lattice", None)
 
     def _restore_xi_lattice(self, saved) -> None:
         """A resumed run continues with the lattice of the interrupted one; a checkpoint without one
