@@ -13,7 +13,8 @@
   refuses cleanly when none is readable (exit status 2).
 * **CALADT's xi lattice is checkpointed** beside the pipeline's state (``caladt_xi_lattice``; not
   in it, so checkpoints load strictly into ``casa-monosdf``): a resumed run continues with the
-  lattice and refresh period of the interrupted one.
+  lattice and refresh period of the interrupted one (``--load-step`` is the host's loading: the
+  lattice then starts empty and is refilled from the loaded field).
 * **Setup errors are one line.** A bad dataset (``DataFormatError``), a missing or stale SAUA
   cache, a bad checkpoint: printed as one line, exit status 2, no traceback. A model that needs
   the SAUA maps (casa-sdf's schedules other than ``uniform``, CALADT's ``angmf`` signal) fails at
