@@ -22,7 +22,7 @@ from typing import Dict, Optional
 
 
 #: the components-table row the demo trains (its flags live in configs/ablation/components.toml): the
-#: best-scoring CASA row of our study on `room` (docs/results/README.md)
+#: best-scoring CASA row of our study (the best F on `lounge` at both seeds; docs/results/README.md)
 DEMO_ROW = "+CALADT"
 #: replaces the row's xi evaluation (the ablation tables pin the paper's per-sample xi) so that the demo stays
 #: within 15 minutes on 2 CPU cores: xi from the lattice (exact at its corners, amortised; +4 % time, the
