@@ -313,7 +313,14 @@ class CasaTrainer(Trainer):
         if lattice is None or saved is None:
             return
         device = next(self.pipeline.model.parameters()).device
-        if not lattice.load_state_dict(saved, device=device):
+        try:
+            restored = lattice.load_state_dict(saved, device=device)
+        except (KeyError, ValueError, TypeError, RuntimeError) as err:  # a damaged entry: the lattice is a cache, refill it
+            lattice.clear()
+            CONSOLE.print(f"[yellow]casa: warning: the checkpoint's xi lattice is unreadable ({err}); it starts empty "
+                          "and is refilled from the loaded field")
+            return
+        if not restored:
             CONSOLE.print("[yellow]casa: warning: the checkpoint's xi lattice has another resolution, scene box or "
                           "refresh period than this run's; it starts empty and is refilled from the loaded field")
 
