@@ -10,6 +10,7 @@ import shlex
 import shutil
 import sys
 import traceback
+from pathlib import Path
 
 import pytest
 
@@ -226,3 +227,141 @@ def test_curve_every_must_be_positive(tiny_dataset, tmp_path, capsys):
     assert code != 0
     assert "--curve-every must be a positive" in capsys.readouterr().err
     assert not (tmp_path / "out").exists()  # refused before anything is written
+
+
+class FakeCasa:
+    """Stands in for the runner's subprocesses: records each ``casa`` command and leaves what the real
+    one leaves (a run folder with a checkpoint, a mesh, a metrics file). ``codes[sub]``: exit codes to
+    return; ``raise_on_train``: the process is killed during training (after its first checkpoint)."""
+
+    def __init__(self):
+        self.commands, self.codes, self.raise_on_train = [], {}, False
+
+    def __call__(self, cmd, log):
+        args = cmd[3:]
+        self.commands.append(args)
+        with log.open("a") as handle:
+            handle.write("$ casa " + " ".join(args) + "\n")
+        sub = args[0]
+        value = {args[i]: args[i + 1] for i in range(len(args) - 1) if args[i].startswith("--")}
+        if sub == "train" and "--resume" not in value:
+            run_dir = Path(value["--output-dir"]) / "run" / value["--method"] / "run"
+            (run_dir / "nerfstudio_models").mkdir(parents=True)
+            (run_dir / "config.yml").write_text("fake\n")
+            (run_dir / "nerfstudio_models" / "step-000000001.ckpt").write_bytes(b"ckpt")
+            if self.raise_on_train:
+                raise KeyboardInterrupt
+        if sub == "extract-mesh" and self.codes.get(sub, 0) == 0:
+            Path(value["--output"]).write_text("mesh\n")
+        if sub == "eval" and self.codes.get(sub, 0) == 0:
+            Path(value["--output"]).write_text(json.dumps({
+                "metrics": {"acc": 0.03, "comp": 0.05, "prec": 0.9, "recall": 0.8, "fscore": 0.85},
+                "regions": {"planar": {"fscore": 0.9}, "high_frequency": {"fscore": 0.6}}}))
+        return self.codes.get(sub if "--resume" not in value else "resume", 0)
+
+    def subcommands(self):
+        return [c[0] + (" --resume" if "--resume" in c else "") for c in self.commands]
+
+
+def _row(table, name):
+    return next(r for r in load_table(table)["rows"] if r["name"] == name)
+
+
+def _run_row(tmp_path, table, name, seed=0, row=None):
+    data = tmp_path / "scene"
+    data.mkdir(exist_ok=True)
+    return ablation.run_row(table, row or _row(table, name), seed, data, tmp_path / "out", "cpu", 4, 24,
+                            tmp_path / "out" / "region_thresholds.json")
+
+
+@pytest.fixture()
+def fake_casa(monkeypatch):
+    fake = FakeCasa()
+    monkeypatch.setattr(ablation, "_run", fake)
+    return fake
+
+
+def test_rows_that_are_one_experiment_share_one_run(tmp_path, fake_casa):
+    first = _run_row(tmp_path, "components", "Baseline")
+    assert first["state"] == "finished" and fake_casa.subcommands() == ["train", "extract-mesh", "eval"]
+    # the schedules table's Static Threshold has the Baseline's flags: its result, nothing run
+    shared = _run_row(tmp_path, "schedules", "Static Threshold")
+    assert fake_casa.subcommands() == ["train", "extract-mesh", "eval"]
+    assert shared["same_run_as"] == "runs/components/baseline/seed0"
+    assert shared["metrics"] == first["metrics"] and shared["row"] == "Static Threshold"
+    assert json.loads((tmp_path / "out/runs/schedules/static-threshold/seed0/status.json").read_text()) == shared
+    # the order of the flags does not matter ...
+    reordered = dict(_row("components", "Baseline"), name="Reordered")
+    reordered["argv"] = reordered["argv"][2:] + reordered["argv"][:2]
+    assert _run_row(tmp_path, "components", "Reordered", row=reordered)["same_run_as"] == shared["same_run_as"]
+    # ... but another seed, another flag value or another mesh resolution is another experiment
+    assert "same_run_as" not in _run_row(tmp_path, "schedules", "Static Threshold", seed=1)
+    assert "same_run_as" not in _run_row(tmp_path, "schedules", "Inv-Uncertainty")
+    assert fake_casa.subcommands().count("train") == 3
+    base = ablation._read_json(tmp_path / "out/runs/components/baseline/seed0/status.json")
+    assert ablation.run_identity(base) != ablation.run_identity(
+        dict(base, commands=[base["commands"][0], base["commands"][1].replace("--resolution 24", "--resolution 32")]))
+
+
+def test_a_field_without_surface_is_a_result_not_a_failure(tmp_path, fake_casa):
+    from casa_plugin.experiments.stages import NO_SURFACE_EXIT_CODE
+
+    fake_casa.codes["extract-mesh"] = NO_SURFACE_EXIT_CODE
+    status = _run_row(tmp_path, "components", "+SAUA")
+    assert status["state"] == "no-surface" and fake_casa.subcommands() == ["train", "extract-mesh"]  # no eval
+    assert status["metrics"]["fscore"] == 0.0 and status["metrics"]["acc"] is None
+    assert _run_row(tmp_path, "components", "+SAUA") == status  # a result: a rerun keeps it
+    assert fake_casa.subcommands() == ["train", "extract-mesh"]
+    other = dict(status, seed=1, state="finished", metrics=dict(status["metrics"], acc=0.04, fscore=0.5))
+    table = load_table("components")
+    statuses = {row["name"]: [] for row in table["rows"]}
+    statuses["+SAUA"] = [status, other]
+    md = ablation.write_table(table, statuses, tmp_path, "header").read_text()
+    line = next(l for l in md.splitlines() if l.startswith("| +SAUA |"))
+    assert "| 0.040 |" in line  # accuracy: the seed with a surface only
+    assert "0.250 ± 0.354" in line  # F: the seed without a surface counts as 0
+    assert "2/2 (seed 0: no surface, F = 0) |" in line
+    # any other extraction failure is a failure, retried on a rerun
+    fake_casa.codes["extract-mesh"] = 1
+    assert _run_row(tmp_path, "components", "+SAUA", seed=1)["state"] == "failed"
+
+
+def test_a_killed_training_is_resumed_not_restarted(tmp_path, fake_casa):
+    fake_casa.raise_on_train = True
+    with pytest.raises(KeyboardInterrupt):
+        _run_row(tmp_path, "components", "Baseline")
+    status_path = tmp_path / "out/runs/components/baseline/seed0/status.json"
+    assert json.loads(status_path.read_text())["state"] == "running"  # the table says "not finished"
+    fake_casa.raise_on_train = False
+    status = _run_row(tmp_path, "components", "Baseline")
+    assert status["state"] == "finished" and status["resumed"] is True
+    assert fake_casa.subcommands() == ["train", "train --resume", "extract-mesh", "eval"]
+    run_dir = tmp_path / "out/runs/components/baseline/seed0/run/casa-sdf/run"
+    assert fake_casa.commands[1] == ["train", "--resume", str(run_dir)]
+
+
+def test_a_finished_training_whose_eval_failed_is_not_trained_again(tmp_path, fake_casa):
+    fake_casa.codes["eval"] = 1
+    assert _run_row(tmp_path, "components", "Baseline")["failed_stage"] == "eval"
+    fake_casa.codes["eval"] = 0
+    assert _run_row(tmp_path, "components", "Baseline")["state"] == "finished"
+    # `casa train --resume` of a finished run trains no step; then the mesh and the evaluation again
+    assert fake_casa.subcommands() == ["train", "extract-mesh", "eval", "train --resume", "extract-mesh", "eval"]
+
+
+def test_what_cannot_be_resumed_is_trained_from_the_start_in_a_clean_folder(tmp_path, fake_casa):
+    fake_casa.codes["eval"] = 1
+    _run_row(tmp_path, "components", "Baseline")
+    run_dir = tmp_path / "out/runs/components/baseline/seed0/run/casa-sdf/run"
+    (run_dir / "nerfstudio_models" / "step-000000099.ckpt").write_bytes(b"stale")
+    fake_casa.codes.update(eval=0, resume=2)  # e.g. no readable checkpoint
+    assert _run_row(tmp_path, "components", "Baseline")["state"] == "finished"
+    assert fake_casa.subcommands()[3:] == ["train --resume", "train", "extract-mesh", "eval"]
+    assert not (run_dir / "nerfstudio_models" / "step-000000099.ckpt").exists()  # never mixed into the new run
+    # changed flags: the finished run is not resumed, it is replaced
+    (run_dir / "nerfstudio_models" / "step-000000099.ckpt").write_bytes(b"stale")
+    changed = dict(_row("components", "Baseline"))
+    changed["argv"] = changed["argv"] + ["--pipeline.model.saua.eta", "2.0"]
+    assert _run_row(tmp_path, "components", "Baseline", row=changed)["state"] == "finished"
+    assert fake_casa.subcommands()[7:] == ["train", "extract-mesh", "eval"]
+    assert not (run_dir / "nerfstudio_models" / "step-000000099.ckpt").exists()

@@ -450,11 +450,25 @@ def _only_unreadable(models: Path) -> None:
         path.write_bytes(path.read_bytes()[:100])
 
 
+def _no_surface(models: Path) -> None:
+    """The SDF output of the geometry MLP's last layer made the constant +1: no zero level set anywhere."""
+    import torch
+
+    path = sorted(models.glob("step-*.ckpt"))[-1]
+    state = torch.load(path, map_location="cpu", weights_only=True)
+    last = max(int(k.split(".glin")[1].split(".")[0]) for k in state["pipeline"] if ".field.glin" in k)
+    state["pipeline"][f"_model.field.glin{last}.weight_g"][0] = 0.0
+    state["pipeline"][f"_model.field.glin{last}.bias"][0] = 1.0
+    torch.save(state, path)
+
+
 CHECKPOINT_CASES = [
     # (id, change of nerfstudio_models/, exit status, words on stderr)
     ("empty-newer-checkpoint", _empty_newer, 0, ["skipping unreadable checkpoint", "step-000000009.ckpt"]),
     ("nan-parameters", _nan_parameters, 2, ["NaN/Inf values", "diverged"]),
     ("no-readable-checkpoint", _only_unreadable, 2, ["no readable checkpoint", "step-000000002.ckpt"]),
+    # a result, not a crash: its own exit status (NO_SURFACE_EXIT_CODE), which casa ablate records as F = 0
+    ("no-surface", _no_surface, 3, ["no surface", "step 2"]),
 ]
 
 

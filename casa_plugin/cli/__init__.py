@@ -30,7 +30,10 @@ SUBCOMMANDS = [
 
 
 class CasaError(RuntimeError):
-    """An error the user can act on; printed as one line without a traceback."""
+    """An error the user can act on; printed as one line without a traceback; ``casa`` exits with
+    ``exit_code``."""
+
+    exit_code = 2
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -52,7 +55,7 @@ def main(argv: Optional[List[str]] = None) -> int:
         result = args.func(args)
     except CasaError as err:
         print(f"casa {args.command}: error: {err}", file=sys.stderr)
-        return 2
+        return err.exit_code
     return int(result or 0)
 
 

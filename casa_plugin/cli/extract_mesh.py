@@ -5,7 +5,9 @@
 Block-wise marching cubes over the scene box (bounded memory at any resolution, CPU or GPU),
 vertices mapped field frame -> data frame -> GT frame with the transforms the dataparser
 recorded (``worldtogt``). A sidecar ``mesh.json`` records the frame, the checkpoint step and
-whether training had finished.
+whether training had finished. A field without a surface (its zero level set never crosses the
+box) writes nothing and exits with ``NO_SURFACE_EXIT_CODE`` (3), so scripts can tell that outcome
+from a crash.
 """
 
 from __future__ import annotations
@@ -39,6 +41,7 @@ def add_parser(subparsers) -> None:
 
 def run(args) -> int:
     from casa_plugin.cli import CasaError
+    from casa_plugin.experiments.stages import NO_SURFACE_EXIT_CODE
     from casa_plugin.ns.checkpoint import CheckpointError, load_run
     from casa_plugin.ns.extraction import extract_run_mesh
 
@@ -56,8 +59,10 @@ def run(args) -> int:
     mesh = extract_run_mesh(loaded, args.resolution, block=args.block, frame=args.frame, levels=args.levels,
                             stats=query_stats, vertex_colors=args.vertex_colors)
     if len(mesh.faces) == 0:
-        raise CasaError("the zero level set does not cross the scene box: nothing to write "
-                        "(is the run trained? try a later checkpoint)")
+        error = CasaError(f"the zero level set does not cross the scene box: the field at step {loaded.step} has "
+                          "no surface, nothing to write (is the run trained? try a later checkpoint)")
+        error.exit_code = NO_SURFACE_EXIT_CODE
+        raise error
     args.output.parent.mkdir(parents=True, exist_ok=True)
     tmp = args.output.with_name(args.output.name + ".tmp")
     mesh.export(tmp, file_type="ply")

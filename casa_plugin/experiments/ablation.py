@@ -7,8 +7,17 @@ frustum-depth culling, region-aware F-scores from ``casa regions fit`` on the GT
 recall/precision where the GT has part labels), and writes ``OUT/<table>.md`` / ``.csv`` with
 the paper's columns as mean and spread over seeds, each row's time-averaged prior mass M (and
 lambda_base), the exact commands and the machine. Extra flags (``extra``) are appended to every
-row. Finished rows are skipped on a rerun when their flags are unchanged; failed ones (or ones
-whose flags changed) are run again and, if they fail, reported as failed.
+row.
+
+A row's outcome is a RESULT (``finished``: its mesh evaluated; ``no-surface``: the trained field has
+no zero level set in the scene box, which scores F = 0) or not (``failed`` at a stage, or
+``running``: the process was killed). Work is never done twice:
+- a result whose flags are unchanged is kept on a rerun (changed flags run the row again);
+- rows of different tables that are the same experiment (same method, recipe, data, mesh
+  resolution and flag set, whatever the order; e.g. schedules' "Static Threshold" and components'
+  "Baseline") share ONE run: the later row records ``same_run_as`` and the first row's result;
+- a training killed part-way continues from its newest checkpoint (``casa train --resume``) to
+  its original end, and a finished training whose mesh or evaluation failed is not trained again.
 
 With ``curve_every`` the runs keep a checkpoint every N steps, and each one is meshed and evaluated
 too: ``OUT/<table>_curve.csv`` and ``.png`` hold F-score against iterations (mean over seeds).
@@ -26,6 +35,7 @@ import os
 import platform
 import re
 import shlex
+import shutil
 import statistics
 import subprocess
 import sys
@@ -35,7 +45,8 @@ from pathlib import Path
 from typing import Dict, List, Optional, Sequence
 
 from casa_plugin.experiments.recipes import flags_to_argv, recipes_dir
-from casa_plugin.experiments.stages import budget_flags
+from casa_plugin.experiments.stages import NO_SURFACE_EXIT_CODE, budget_flags
+from casa_plugin.fileio import atomic_write_json
 
 TABLES = ("components", "schedules", "sources", "signal")
 METRIC_LABELS = {"acc": "Acc ↓", "comp": "Comp ↓", "prec": "Prec ↑", "recall": "Recall ↑", "fscore": "F-score ↑"}
@@ -43,6 +54,14 @@ REGIONS = ("planar", "transitional", "high_frequency")
 XI_CONSTANT_FLAG = "--pipeline.model.caladt.xi-constant"
 #: per-face part labels of the GT mesh (casa synth writes them; casa eval --parts reads them)
 GT_PARTS_FILE = "gt_mesh_parts.npz"
+#: a row's outcomes that are results (a rerun with the same flags keeps them): a mesh evaluated, or a
+#: field with no surface at all (its zero level set never crosses the scene box)
+RESULT_STATES = ("finished", "no-surface")
+#: the protocol's scores of a run with no surface: nothing is recalled (F = 0); accuracy, completeness
+#: and precision are undefined (no reconstructed point) and left empty
+NO_SURFACE_METRICS = {"acc": None, "comp": None, "prec": None, "recall": 0.0, "fscore": 0.0}
+#: ns-train flags that choose which checkpoints are kept, not what is optimised
+SAVE_FLAGS = ("--steps-per-save", "--save-only-latest-checkpoint")
 
 
 def load_table(name: str) -> Dict:
@@ -129,18 +148,15 @@ def _run_dir(row_dir: Path, method: str) -> Path:
 def _xi_constant(table: str, row: Dict, seed: int, out: Path) -> float:
     """c for a ``xi_constant_from`` row: the mean near-surface xi logged by the source row's run."""
     source = row["xi_constant_from"]
-    src_dir = _row_dir(out, table, source, seed)
-    status_path = src_dir / "status.json"
-    state = json.loads(status_path.read_text()).get("state") if status_path.is_file() else None
+    status = _read_json(_row_dir(out, table, source, seed) / "status.json") or {}
+    state = status.get("state")
     if state != "finished":
         raise RuntimeError(f"row '{row['name']}' needs the mean xi of row '{source}' (seed {seed}), which has not "
                            f"finished (state: {state or 'not run'})")
-    method = json.loads(status_path.read_text()).get("method", "casa-sdf")
-    xi_file = _run_dir(src_dir, method) / "caladt_xi.json"
-    xi = json.loads(xi_file.read_text()).get("xi_mean") if xi_file.is_file() else None
+    xi = (status.get("caladt_xi") or {}).get("xi_mean")  # the run's caladt_xi.json, recorded when it finished
     if xi is None:
-        raise RuntimeError(f"row '{row['name']}': {xi_file} holds no mean xi (did the '{source}' run open CALADT's "
-                           "gate?)")
+        raise RuntimeError(f"row '{row['name']}': the '{source}' run (seed {seed}) logged no mean xi (did it open "
+                           "CALADT's gate?)")
     return float(xi)
 
 
@@ -158,7 +174,13 @@ def _curve_point(step: int, result: Dict) -> Dict:
 def run_row(table: str, row: Dict, seed: int, data: Path, out: Path, recipe: str, iterations: Optional[int],
             resolution: int, thresholds: Path, extra: Sequence[str] = (), curve_every: Optional[int] = None) -> Dict:
     """Train, extract and evaluate one row for one seed (and, with ``curve_every``, every N-th step's
-    checkpoint: ``status["curve"]``); returns its status record."""
+    checkpoint: ``status["curve"]``); returns its status record (``state``: see :data:`RESULT_STATES`,
+    else "failed" or, for a run that was killed, "running").
+
+    Work is never done twice: a result with the same flags is kept; a run with the same identity in
+    another table is that row's result too (:func:`run_identity`); a training killed part-way is
+    resumed from its newest checkpoint (``casa train --resume``), and a finished training whose mesh
+    or evaluation failed is not trained again."""
     row_dir = _row_dir(out, table, row["name"], seed)
     row_dir.mkdir(parents=True, exist_ok=True)
     status_path = row_dir / "status.json"
@@ -172,17 +194,16 @@ def run_row(table: str, row: Dict, seed: int, data: Path, out: Path, recipe: str
             flags += [XI_CONSTANT_FLAG, repr(_xi_constant(table, row, seed, out))]
     except RuntimeError as err:
         status.update(state="failed", failed_stage="setup", error=str(err))
-        status_path.write_text(json.dumps(status, indent=2))
+        atomic_write_json(status_path, status)
         return status
     flags += list(extra)
-    if status_path.is_file():
-        previous = json.loads(status_path.read_text())
-        if (previous.get("state") == "finished" and previous.get("flags") == flags
-                and (curve_every is None or previous.get("curve_every") == curve_every)):
-            return previous
-        if previous.get("state") == "finished":
-            print(f"casa ablate: {table} / {row['name']} / seed {seed}: flags changed since the finished run, "
-                  "running it again", flush=True)
+    previous = _read_json(status_path) or {}
+    if (previous.get("state") in RESULT_STATES and previous.get("flags") == flags
+            and (curve_every is None or previous.get("curve_every") == curve_every)):
+        return previous
+    if previous.get("state") in RESULT_STATES:
+        print(f"casa ablate: {table} / {row['name']} / seed {seed}: flags changed since the finished run, "
+              "running it again", flush=True)
     run_dir = _run_dir(row_dir, row["method"])
     train = _casa("train", "--method", row["method"], "--recipe", recipe, "--data", str(data), "--output-dir",
                   str(row_dir), "--experiment-name", "run", "--timestamp", "run", "--", *flags)
@@ -203,12 +224,48 @@ def run_row(table: str, row: Dict, seed: int, data: Path, out: Path, recipe: str
 
     extract, evaluate = extract_cmd(mesh), eval_cmd(mesh, metrics)
     status.update(flags=flags, commands=[_shown(c) for c in (train, extract, evaluate)])
+    same = _same_run(out, row_dir, seed, run_identity(status), curve_every)
+    if same is not None:
+        source_dir, source = same
+        shared = f"{source_dir.relative_to(out).as_posix()}"
+        with log.open("a") as handle:
+            handle.write(f"\nsame run as {shared} (same method, recipe, data, resolution and flags): its result is "
+                         "this row's\n")
+        status = dict(source, table=table, row=row["name"], flags=flags, same_run_as=shared)
+        atomic_write_json(status_path, status)
+        return status
     start = time.time()
-    for stage, cmd in (("train", train), ("extract-mesh", extract), ("eval", evaluate)):
-        code = _run(cmd, log)
+    # resume only a run of these very flags; anything else left in the folder is removed, never mixed in
+    resumable = (previous.get("state") in ("running", "failed") and previous.get("flags") == flags
+                 and (run_dir / "config.yml").is_file() and _checkpoint_steps(run_dir / "nerfstudio_models"))
+    status.update(state="running")
+    atomic_write_json(status_path, status)  # a killed run is recognised (and resumed) next time
+    code = None
+    if resumable:
+        code = _run(_casa("train", "--resume", str(run_dir)), log)
+        if code == 2:  # nothing readable to resume from (the message is in the log): start again
+            print(f"casa ablate: {table} / {row['name']} / seed {seed}: could not resume (see {log}), training "
+                  "from the start", flush=True)
+            code = None
+        else:
+            status.update(resumed=True)
+    if code is None:
+        shutil.rmtree(row_dir / "run", ignore_errors=True)
+        code = _run(train, log)
+    stages = (("train", None), ("extract-mesh", extract), ("eval", evaluate))
+    for stage, cmd in stages:
+        if cmd is not None:
+            code = _run(cmd, log)
+        if stage == "extract-mesh" and code == NO_SURFACE_EXIT_CODE:
+            status.update(state="no-surface", seconds=round(time.time() - start, 1), metrics=dict(NO_SURFACE_METRICS),
+                          regions={k: 0.0 for k in REGIONS}, parts={"thin": {"recall": 0.0, "prec": None}},
+                          prior_mass=_read_json(run_dir / "saua_mass.json"),
+                          caladt_xi=_read_json(run_dir / "caladt_xi.json"))
+            atomic_write_json(status_path, status)
+            return status
         if code != 0:
             status.update(state="failed", failed_stage=stage, returncode=code, log=str(log))
-            status_path.write_text(json.dumps(status, indent=2))
+            atomic_write_json(status_path, status)
             return status
     result = json.loads(metrics.read_text())
     if curve_every:
@@ -220,7 +277,7 @@ def run_row(table: str, row: Dict, seed: int, data: Path, out: Path, recipe: str
                 code = _run(cmd, log)
                 if code != 0:
                     status.update(state="failed", failed_stage=f"curve (step {step})", returncode=code, log=str(log))
-                    status_path.write_text(json.dumps(status, indent=2))
+                    atomic_write_json(status_path, status)
                     return status
             curve.append(_curve_point(step, json.loads(point_metrics.read_text())))
             point_mesh.unlink()
@@ -230,12 +287,66 @@ def run_row(table: str, row: Dict, seed: int, data: Path, out: Path, recipe: str
                   regions={k: v.get("fscore") for k, v in result.get("regions", {}).items()},
                   parts=result.get("parts"), prior_mass=_read_json(run_dir / "saua_mass.json"),
                   caladt_xi=_read_json(run_dir / "caladt_xi.json"))
-    status_path.write_text(json.dumps(status, indent=2))
+    atomic_write_json(status_path, status)
     return status
 
 
+def _flag_pairs(argv: Sequence[str]) -> Optional[Dict[str, str]]:
+    """``["--key", "value", ...]`` -> {key: value} (the last one wins, as in ns-train), save flags left out;
+    None when ``argv`` is not a list of pairs."""
+    if len(argv) % 2:
+        return None
+    pairs: Dict[str, str] = {}
+    for key, value in zip(argv[::2], argv[1::2]):
+        if not key.startswith("--") or value.startswith("--"):
+            return None
+        if key not in SAVE_FLAGS:
+            pairs[key] = value
+    return pairs
+
+
+def run_identity(status: Dict) -> Optional[str]:
+    """What makes two rows (of any tables) one experiment: the method, recipe, data and mesh resolution of
+    their commands and their flag set (order-free, the checkpoint-saving flags left out; the seed is a
+    flag). E.g. the schedules table's "Static Threshold" IS the components table's "Baseline". None when
+    the record does not say (no reuse then)."""
+    commands, flags = status.get("commands") or [], _flag_pairs(status.get("flags") or [])
+    if len(commands) < 2 or flags is None:
+        return None
+    train, extract = shlex.split(commands[0]), shlex.split(commands[1])
+    train = train[:train.index("--")] if "--" in train else train
+
+    def value(tokens: List[str], key: str) -> Optional[str]:
+        return tokens[tokens.index(key) + 1] if key in tokens[:-1] else None
+
+    return json.dumps({"method": status.get("method"), "recipe": value(train, "--recipe"),
+                       "data": value(train, "--data"), "resolution": value(extract, "--resolution"),
+                       "flags": sorted(flags.items())})
+
+
+def _same_run(out: Path, row_dir: Path, seed: int, identity: Optional[str],
+              curve_every: Optional[int]) -> Optional[tuple]:
+    """(row folder, status) of a result of another row with this identity (and the curve asked for)."""
+    if identity is None:
+        return None
+    for path in sorted((out / "runs").glob(f"*/*/seed{seed}/status.json")):
+        if path.parent == row_dir:
+            continue
+        status = _read_json(path)
+        if (status and status.get("state") in RESULT_STATES and not status.get("same_run_as")
+                and (curve_every is None or status.get("curve_every") == curve_every)
+                and run_identity(status) == identity):
+            return path.parent, status
+    return None
+
+
 def _read_json(path: Path) -> Optional[Dict]:
-    return json.loads(path.read_text()) if path.is_file() else None
+    """The JSON object in ``path``; None when there is none (or it is not readable JSON: a run killed while
+    writing it is treated as not written)."""
+    try:
+        return json.loads(path.read_text()) if path.is_file() else None
+    except (OSError, ValueError):
+        return None
 
 
 def _mean_spread(values: Sequence[Optional[float]], digits: int = 3) -> str:
@@ -284,8 +395,8 @@ def write_table(table: Dict, statuses: Dict[str, List[Dict]], out: Path, header:
     rows_csv = []
     for row in table["rows"]:
         runs = statuses[row["name"]]
-        done = [r for r in runs if r.get("state") == "finished"]
-        failed = [r for r in runs if r.get("state") != "finished"]
+        done = [r for r in runs if r.get("state") in RESULT_STATES]  # a field with no surface scores F = 0
+        failed = [r for r in runs if r.get("state") not in RESULT_STATES]
         cells = [_mean_spread([r["metrics"][c] for r in done]) for c in columns]
         cells += [_mean_spread([r["regions"].get(k) for r in done]) for k in REGIONS]
         cells += [_mean_spread([_thin(r, "recall") for r in done]), _mean_spread([_thin(r, "prec") for r in done])]
@@ -293,8 +404,10 @@ def write_table(table: Dict, statuses: Dict[str, List[Dict]], out: Path, header:
                   _mean_spread([_mass(r, "relative_to_baseline") for r in done]),
                   _mean_spread([_mass(r, "lambda_base") if _mass(r, "lambda_base_mode") != "unused" else None
                                 for r in done], digits=4)]
-        seeds = f"{len(done)}/{len(runs)}" + (" (FAILED: " + ", ".join(
-            f"seed {r['seed']} at {r.get('failed_stage')}" for r in failed) + ")" if failed else "")
+        notes = [f"seed {r['seed']}: no surface, F = 0" for r in done if r["state"] == "no-surface"]
+        notes += [f"seed {r['seed']}: " + (f"FAILED at {r.get('failed_stage')}" if r.get("state") == "failed"
+                                           else "not finished") for r in failed]
+        seeds = f"{len(done)}/{len(runs)}" + (f" ({'; '.join(notes)})" if notes else "")
         md.append(f"| {row['name']} | " + " | ".join(cells) + f" | {seeds} |")
         for r in runs:
             rec = {"table": table["table"], "row": row["name"], "seed": r["seed"], "state": r.get("state")}
@@ -305,7 +418,9 @@ def write_table(table: Dict, statuses: Dict[str, List[Dict]], out: Path, header:
                        lambda_base=_mass(r, "lambda_base"), xi_mean=(r.get("caladt_xi") or {}).get("xi_mean"))
             rows_csv.append(rec)
     md += ["", "M = mean of w_prior over the training pixels and tau in [0, 1] (closed form from the cached maps); "
-           "M / M_base relative to the static-threshold Baseline on the same data.", "",
+           "M / M_base relative to the static-threshold Baseline on the same data. A run whose field has no surface "
+           "(its zero level set never crosses the scene box) scores F = 0 and recall 0, and enters the mean so; its "
+           "accuracy, completeness and precision are undefined and left out.", "",
            "Commands (one row, one seed; the others differ only in their flags and --machine.seed):", ""]
     for row in table["rows"]:
         if statuses[row["name"]] and statuses[row["name"]][0].get("commands"):
@@ -383,10 +498,7 @@ def run_tables(names: Sequence[str], data: Path, out: Path, recipe: str, iterati
                 print(f"casa ablate: {name} / {row['name']} / seed {seed} ...", flush=True)
                 status = run_row(name, row, seed, data, out, recipe, iterations, resolution, thresholds, extra,
                                  curve_every=curve_every)
-                print(f"casa ablate: {name} / {row['name']} / seed {seed}: {status['state']}"
-                      + (f" F={status['metrics']['fscore']:.3f}" if status["state"] == "finished" else
-                         f" at {status.get('failed_stage')} ({status.get('error') or 'log: ' + str(status.get('log'))})"),
-                      flush=True)
+                print(f"casa ablate: {name} / {row['name']} / seed {seed}: {_outcome(status)}", flush=True)
                 statuses[row["name"]].append(status)
         for row in table["rows"]:  # rows not run now: their earlier results, where there are any
             if not statuses[row["name"]]:
@@ -397,6 +509,16 @@ def run_tables(names: Sequence[str], data: Path, out: Path, recipe: str, iterati
         if curve is not None:
             written.append(curve)
     return written
+
+
+def _outcome(status: Dict) -> str:
+    """One line for the console: the state and F, or where and why it failed."""
+    state = status["state"]
+    if state in RESULT_STATES:
+        return (f"{state} F={status['metrics']['fscore']:.3f}"
+                + (f" (same run as {status['same_run_as']})" if status.get("same_run_as") else "")
+                + (" (resumed)" if status.get("resumed") else ""))
+    return f"{state} at {status.get('failed_stage')} ({status.get('error') or 'log: ' + str(status.get('log'))})"
 
 
 def _selected_rows(table: Dict, rows: Optional[Sequence[str]]) -> List[Dict]:
