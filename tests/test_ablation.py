@@ -358,10 +358,28 @@ def test_what_cannot_be_resumed_is_trained_from_the_start_in_a_clean_folder(tmp_
     assert _run_row(tmp_path, "components", "Baseline")["state"] == "finished"
     assert fake_casa.subcommands()[3:] == ["train --resume", "train", "extract-mesh", "eval"]
     assert not (run_dir / "nerfstudio_models" / "step-000000099.ckpt").exists()  # never mixed into the new run
-    # changed flags: the finished run is not resumed, it is replaced
+    # changed flags: the finished run is not resumed; a new one runs, and the earlier result is kept aside
     (run_dir / "nerfstudio_models" / "step-000000099.ckpt").write_bytes(b"stale")
     changed = dict(_row("components", "Baseline"))
     changed["argv"] = changed["argv"] + ["--pipeline.model.saua.eta", "2.0"]
     assert _run_row(tmp_path, "components", "Baseline", row=changed)["state"] == "finished"
     assert fake_casa.subcommands()[7:] == ["train", "extract-mesh", "eval"]
     assert not (run_dir / "nerfstudio_models" / "step-000000099.ckpt").exists()
+    kept = tmp_path / "out/runs/components/baseline/seed0.replaced-1"
+    assert json.loads((kept / "status.json").read_text())["flags"] == [*_row("components", "Baseline")["argv"],
+                                                                        "--machine.seed", "0",
+                                                                        *ablation.budget_flags(4),
+                                                                        "--steps-per-save", "4"]
+    assert (kept / "run/casa-sdf/run/nerfstudio_models/step-000000099.ckpt").is_file()
+
+
+def test_the_same_flags_in_another_order_or_given_twice_keep_the_result(tmp_path, fake_casa):
+    first = _run_row(tmp_path, "components", "+CALADT")
+    row = dict(_row("components", "+CALADT"))
+    # e.g. a --set that repeats a flag the table file now pins, in another place on the line
+    row["argv"] = row["argv"][2:] + row["argv"][:2] + ["--pipeline.model.caladt.xi-points", "per-sample"]
+    assert _run_row(tmp_path, "components", "+CALADT", row=row) == first
+    assert fake_casa.subcommands() == ["train", "extract-mesh", "eval"]  # nothing ran again
+    assert not list((tmp_path / "out/runs/components/caladt").glob("seed0.replaced-*"))
+    assert not ablation.same_flag_set(["--a", "1"], ["--a", "2"]) and ablation.same_flag_set(["--a", "1"], ["--a", "2",
+                                                                                                             "--a", "1"])

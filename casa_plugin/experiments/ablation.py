@@ -12,7 +12,9 @@ row.
 A row's outcome is a RESULT (``finished``: its mesh evaluated; ``no-surface``: the trained field has
 no zero level set in the scene box, which scores F = 0) or not (``failed`` at a stage, or
 ``running``: the process was killed). Work is never done twice:
-- a result whose flags are unchanged is kept on a rerun (changed flags run the row again);
+- a result whose flags are unchanged (the same values, in any order, repeats included) is kept on
+  a rerun; changed flags run the row again, and the earlier result is moved to ``seedN.replaced-K``,
+  never overwritten;
 - rows of different tables that are the same experiment (same method, recipe, data, mesh
   resolution and flag set, whatever the order; e.g. schedules' "Static Threshold" and components'
   "Baseline") share ONE run: the later row records ``same_run_as`` and the first row's result;
@@ -198,12 +200,16 @@ def run_row(table: str, row: Dict, seed: int, data: Path, out: Path, recipe: str
         return status
     flags += list(extra)
     previous = _read_json(status_path) or {}
-    if (previous.get("state") in RESULT_STATES and previous.get("flags") == flags
+    same_flags = same_flag_set(previous.get("flags"), flags)
+    if (previous.get("state") in RESULT_STATES and same_flags
             and (curve_every is None or previous.get("curve_every") == curve_every)):
         return previous
-    if previous.get("state") in RESULT_STATES:
+    if previous.get("state") in RESULT_STATES:  # kept beside the new run, never overwritten
+        kept = _set_aside(row_dir)
         print(f"casa ablate: {table} / {row['name']} / seed {seed}: flags changed since the finished run, "
-              "running it again", flush=True)
+              f"running it again (the earlier result is kept in {kept})", flush=True)
+        row_dir.mkdir(parents=True)
+        previous, same_flags = {}, False
     run_dir = _run_dir(row_dir, row["method"])
     train = _casa("train", "--method", row["method"], "--recipe", recipe, "--data", str(data), "--output-dir",
                   str(row_dir), "--experiment-name", "run", "--timestamp", "run", "--", *flags)
@@ -236,7 +242,7 @@ def run_row(table: str, row: Dict, seed: int, data: Path, out: Path, recipe: str
         return status
     start = time.time()
     # resume only a run of these very flags; anything else left in the folder is removed, never mixed in
-    resumable = (previous.get("state") in ("running", "failed") and previous.get("flags") == flags
+    resumable = (previous.get("state") in ("running", "failed") and same_flags
                  and (run_dir / "config.yml").is_file() and _checkpoint_steps(run_dir / "nerfstudio_models"))
     status.update(state="running")
     atomic_write_json(status_path, status)  # a killed run is recognised (and resumed) next time
@@ -303,6 +309,23 @@ def _flag_pairs(argv: Sequence[str]) -> Optional[Dict[str, str]]:
         if key not in SAVE_FLAGS:
             pairs[key] = value
     return pairs
+
+
+def same_flag_set(a: Optional[Sequence[str]], b: Sequence[str]) -> bool:
+    """Whether two flag lists set the same values (order, repeats and checkpoint-saving flags aside)."""
+    if a is None:
+        return False
+    pairs_a, pairs_b = _flag_pairs(a), _flag_pairs(b)
+    return pairs_a == pairs_b if pairs_a is not None and pairs_b is not None else list(a) == list(b)
+
+
+def _set_aside(row_dir: Path) -> Path:
+    """Move a row folder holding an earlier result to ``seedN.replaced-K`` (the first free K)."""
+    k = 1
+    while (kept := row_dir.with_name(f"{row_dir.name}.replaced-{k}")).exists():
+        k += 1
+    row_dir.rename(kept)
+    return kept
 
 
 def run_identity(status: Dict) -> Optional[str]:
