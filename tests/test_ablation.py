@@ -312,7 +312,8 @@ def test_a_field_without_surface_is_a_result_not_a_failure(tmp_path, fake_casa):
     assert status["metrics"]["fscore"] == 0.0 and status["metrics"]["acc"] is None
     assert _run_row(tmp_path, "components", "+SAUA") == status  # a result: a rerun keeps it
     assert fake_casa.subcommands() == ["train", "extract-mesh"]
-    other = dict(status, seed=1, state="finished", metrics=dict(status["metrics"], acc=0.04, fscore=0.5))
+    other = dict(status, seed=1, state="finished", metrics=dict(status["metrics"], acc=0.04, fscore=0.5),
+                 regions={"planar": 0.9, "transitional": None, "high_frequency": 0.6}, parts=None)
     table = load_table("components")
     statuses = {row["name"]: [] for row in table["rows"]}
     statuses["+SAUA"] = [status, other]
@@ -321,6 +322,9 @@ def test_a_field_without_surface_is_a_result_not_a_failure(tmp_path, fake_casa):
     assert "| 0.040 |" in line  # accuracy: the seed with a surface only
     assert "0.250 ± 0.354" in line  # F: the seed without a surface counts as 0
     assert "2/2 (seed 0: no surface, F = 0) |" in line
+    # ... in the regions the GT has (planar, high-frequency: the evaluated run scored them); not elsewhere
+    cells = [c.strip() for c in line.strip("|").split("|")]
+    assert cells[4:9] == ["0.450 ± 0.636", "n/a", "0.300 ± 0.424", "n/a", "n/a"]  # no part labels in this GT
     # any other extraction failure is a failure, retried on a rerun
     fake_casa.codes["extract-mesh"] = 1
     assert _run_row(tmp_path, "components", "+SAUA", seed=1)["state"] == "failed"

@@ -416,13 +416,19 @@ def write_table(table: Dict, statuses: Dict[str, List[Dict]], out: Path, header:
           "| Row | " + " | ".join([METRIC_LABELS[c] for c in columns] + extra_columns) + " |",
           "|---" * (len(columns) + len(extra_columns) + 1) + "|"]
     rows_csv = []
+    # what the GT has (a region, part labels) shows in the evaluated runs; a run without a surface scores 0
+    # on exactly those columns and leaves the others empty
+    evaluated = [r for runs in statuses.values() for r in runs if r.get("state") == "finished"]
+    has_region = {k for k in REGIONS if any((r.get("regions") or {}).get(k) is not None for r in evaluated)}
+    has_parts = any(_thin(r, "recall") is not None for r in evaluated)
     for row in table["rows"]:
         runs = statuses[row["name"]]
         done = [r for r in runs if r.get("state") in RESULT_STATES]  # a field with no surface scores F = 0
         failed = [r for r in runs if r.get("state") not in RESULT_STATES]
         cells = [_mean_spread([r["metrics"][c] for r in done]) for c in columns]
-        cells += [_mean_spread([r["regions"].get(k) for r in done]) for k in REGIONS]
-        cells += [_mean_spread([_thin(r, "recall") for r in done]), _mean_spread([_thin(r, "prec") for r in done])]
+        cells += [_mean_spread([r["regions"].get(k) for r in done]) if k in has_region else "n/a" for k in REGIONS]
+        cells += [_mean_spread([_thin(r, "recall") for r in done]) if has_parts else "n/a",
+                  _mean_spread([_thin(r, "prec") for r in done])]
         cells += [_mean_spread([_mass(r, "prior_mass") for r in done], digits=4),
                   _mean_spread([_mass(r, "relative_to_baseline") for r in done]),
                   _mean_spread([_mass(r, "lambda_base") if _mass(r, "lambda_base_mode") != "unused" else None
