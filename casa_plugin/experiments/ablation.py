@@ -241,23 +241,12 @@ def run_row(table: str, row: Dict, seed: int, data: Path, out: Path, recipe: str
         atomic_write_json(status_path, status)
         return status
     start = time.time()
-    # resume only a run of these very flags; anything else left in the folder is removed, never mixed in
-    resumable = (previous.get("state") in ("running", "failed") and same_flags
-                 and (run_dir / "config.yml").is_file() and _checkpoint_steps(run_dir / "nerfstudio_models"))
     status.update(state="running")
     atomic_write_json(status_path, status)  # a killed run is recognised (and resumed) next time
-    code = None
-    if resumable:
-        code = _run(_casa("train", "--resume", str(run_dir)), log)
-        if code == 2:  # nothing readable to resume from (the message is in the log): start again
-            print(f"casa ablate: {table} / {row['name']} / seed {seed}: could not resume (see {log}), training "
-                  "from the start", flush=True)
-            code = None
-        else:
-            status.update(resumed=True)
-    if code is None:
-        shutil.rmtree(row_dir / "run", ignore_errors=True)
-        code = _run(train, log)
+    # resume only a run of these very flags; anything else left in the folder is removed, never mixed in
+    resumable = (previous.get("state") in ("running", "failed") and same_flags
+                 and (run_dir / "config.yml").is_file() and bool(_checkpoint_steps(run_dir / "nerfstudio_models")))
+    code = _train(train, run_dir, row_dir, log, resumable, status, f"{table} / {row['name']} / seed {seed}")
     stages = (("train", None), ("extract-mesh", extract), ("eval", evaluate))
     for stage, cmd in stages:
         if cmd is not None:
@@ -295,6 +284,21 @@ def run_row(table: str, row: Dict, seed: int, data: Path, out: Path, recipe: str
                   caladt_xi=_read_json(run_dir / "caladt_xi.json"))
     atomic_write_json(status_path, status)
     return status
+
+
+def _train(train: List[str], run_dir: Path, row_dir: Path, log: Path, resumable: bool, status: Dict,
+           label: str) -> int:
+    """The train stage's exit code: ``casa train --resume`` of a resumable run (a finished one trains no
+    step; ``status["resumed"]``), else ``train`` from the start in a clean ``row_dir/run``."""
+    if resumable:
+        code = _run(_casa("train", "--resume", str(run_dir)), log)
+        if code != 2:
+            status.update(resumed=True)
+            return code
+        # 2: nothing readable to resume from (the message is in the log)
+        print(f"casa ablate: {label}: could not resume (see {log}), training from the start", flush=True)
+    shutil.rmtree(row_dir / "run", ignore_errors=True)
+    return _run(train, log)
 
 
 def _flag_pairs(argv: Sequence[str]) -> Optional[Dict[str, str]]:
