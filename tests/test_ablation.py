@@ -325,6 +325,10 @@ def test_a_field_without_surface_is_a_result_not_a_failure(tmp_path, fake_casa):
     # ... in the regions the GT has (planar, high-frequency: the evaluated run scored them); not elsewhere
     cells = [c.strip() for c in line.strip("|").split("|")]
     assert cells[4:9] == ["0.450 ± 0.636", "n/a", "0.300 ± 0.424", "n/a", "n/a"]  # no part labels in this GT
+    with (tmp_path / "components.csv").open() as handle:
+        record = next(r for r in csv.DictReader(handle) if r["row"] == "+SAUA" and r["seed"] == "0")
+    assert (record["state"], record["fscore"], record["fscore_planar"]) == ("no-surface", "0.0", "0.0")
+    assert record["fscore_transitional"] == record["thin_recall"] == record["acc"] == ""  # the same, per run
     # any other extraction failure is a failure, retried on a rerun
     fake_casa.codes["extract-mesh"] = 1
     assert _run_row(tmp_path, "components", "+SAUA", seed=1)["state"] == "failed"

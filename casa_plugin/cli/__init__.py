@@ -13,6 +13,8 @@ import importlib
 import sys
 from typing import List, Optional
 
+from casa_plugin.experiments.stages import USER_ERROR_EXIT_CODE
+
 #: subcommand modules, in the order ``casa --help`` lists them
 SUBCOMMANDS = [
     "casa_plugin.cli.synth",
@@ -33,7 +35,7 @@ class CasaError(RuntimeError):
     """An error the user can act on; printed as one line without a traceback; ``casa`` exits with
     ``exit_code``."""
 
-    exit_code = 2
+    exit_code = USER_ERROR_EXIT_CODE
 
 
 def build_parser() -> argparse.ArgumentParser:

@@ -11,7 +11,8 @@ frustum-depth culling, region-aware F-scores). Writes OUT/<table>.md and .csv (m
 seeds, the commands, the machine). Rerunning keeps every result (a mesh evaluated, or a field with
 no surface: F = 0) whose flags are unchanged; rows of any table that are the same experiment share
 one run; a killed training resumes from its newest checkpoint; failed rows are retried and reported
-as failed if they fail again; a finished row whose flags changed runs again. Extra flags
+as failed if they fail again; a finished row whose flags changed runs again (its earlier result is
+moved to seedN.replaced-K). Extra flags
 (--set KEY=VALUE, repeatable, or ns-train flags after --) apply to every row: a study at another
 lambda_base or budget needs no new table file. Every row reports its time-averaged prior mass M
 (and M relative to the static-threshold Baseline). SAUA rows need the uncertainty caches: made here with

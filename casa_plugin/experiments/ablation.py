@@ -47,7 +47,7 @@ from pathlib import Path
 from typing import Dict, List, Optional, Sequence
 
 from casa_plugin.experiments.recipes import flags_to_argv, recipes_dir
-from casa_plugin.experiments.stages import NO_SURFACE_EXIT_CODE, budget_flags
+from casa_plugin.experiments.stages import NO_SURFACE_EXIT_CODE, USER_ERROR_EXIT_CODE, budget_flags
 from casa_plugin.fileio import atomic_write_json
 
 TABLES = ("components", "schedules", "sources", "signal")
@@ -292,10 +292,10 @@ def _train(train: List[str], run_dir: Path, row_dir: Path, log: Path, resumable:
     step; ``status["resumed"]``), else ``train`` from the start in a clean ``row_dir/run``."""
     if resumable:
         code = _run(_casa("train", "--resume", str(run_dir)), log)
-        if code != 2:
+        if code != USER_ERROR_EXIT_CODE:
             status.update(resumed=True)
             return code
-        # 2: nothing readable to resume from (the message is in the log)
+        # refused (no readable checkpoint, the data moved, ...; the message is in the log)
         print(f"casa ablate: {label}: could not resume (see {log}), training from the start", flush=True)
     shutil.rmtree(row_dir / "run", ignore_errors=True)
     return _run(train, log)
@@ -445,8 +445,9 @@ def write_table(table: Dict, statuses: Dict[str, List[Dict]], out: Path, header:
         for r in runs:
             rec = {"table": table["table"], "row": row["name"], "seed": r["seed"], "state": r.get("state")}
             rec.update({c: (r.get("metrics") or {}).get(c) for c in ("acc", "comp", "prec", "recall", "fscore")})
-            rec.update({f"fscore_{k}": (r.get("regions") or {}).get(k) for k in REGIONS})
-            rec.update(thin_recall=_thin(r, "recall"), thin_precision=_thin(r, "prec"),
+            rec.update({f"fscore_{k}": (r.get("regions") or {}).get(k) if k in has_region else None
+                        for k in REGIONS})
+            rec.update(thin_recall=_thin(r, "recall") if has_parts else None, thin_precision=_thin(r, "prec"),
                        prior_mass=_mass(r, "prior_mass"), prior_mass_relative=_mass(r, "relative_to_baseline"),
                        lambda_base=_mass(r, "lambda_base"), xi_mean=(r.get("caladt_xi") or {}).get("xi_mean"))
             rows_csv.append(rec)

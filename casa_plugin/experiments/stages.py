@@ -14,6 +14,8 @@ from typing import List, Optional
 
 METHODS = ("casa-monosdf", "casa-sdf")
 
+#: ``casa``'s exit code for an error the user can act on (a CasaError: bad input, nothing to resume, ...)
+USER_ERROR_EXIT_CODE = 2
 #: ``casa extract-mesh``'s exit code when the trained field has no surface (its zero level set never
 #: crosses the scene box): a RESULT of the run (F = 0 under every protocol), not a crash; ``casa ablate``
 #: records it as the row's outcome ("no-surface") instead of retrying it.
