@@ -14,6 +14,7 @@ from casa_plugin.core.caladt import (
     XiLattice,
     caladt_modulation,
     curvature_proxy,
+    curvature_proxy_framed,
     progress_gate,
     sharpness_modulation,
     tangent_basis,
@@ -292,3 +293,45 @@ def test_lattice_state_round_trips_through_a_checkpoint(tmp_path):
     saved["ids"][0] = 5 ** 3
     with pytest.raises(ValueError, match="corner ids outside"):
         XiLattice(-1.0, 1.0, resolution=4, refresh_every=10).load_state_dict(saved)
+
+
+def test_framed_curvature_proxy_needs_one_query_and_matches_the_proxy():
+    """curvature_proxy_framed: one normal query of 3N points; with the true normal as the frame it is the paper's
+    proxy; a frame tilted by 10 degrees tilts one step out of the tangent plane (its tangential part is cos 10 degrees)
+    and keeps the other in it, so a sphere's |H_est| scales by (1 + cos 10 degrees) / 2."""
+    sdf_fn, normal_fn = sphere([0.0, 0.0, 0.0], 0.5)
+    pts = torch.nn.functional.normalize(torch.tensor([[1.0, 0.2, 0.1], [0.0, 1.0, 0.3], [0.3, 0.3, 1.0]]), dim=-1) * 0.5
+    calls = []
+
+    def counted(p):
+        calls.append(len(p))
+        return normal_fn(p)
+
+    exact = curvature_proxy(pts, normal_fn(pts), normal_fn, 0.005)
+    framed = curvature_proxy_framed(pts, normal_fn(pts), counted, 0.005)
+    assert calls == [9]
+    assert torch.allclose(framed, exact, rtol=1e-5)
+    assert exact.tolist() == pytest.approx([2.0] * 3, rel=1e-3)  # 1 / r
+    n = normal_fn(pts)
+    t1, _ = tangent_basis(n)
+    tilted = math.cos(math.radians(10)) * n + math.sin(math.radians(10)) * t1
+    assert curvature_proxy_framed(pts, tilted, normal_fn, 0.005).tolist() == pytest.approx(
+        [1.0 + math.cos(math.radians(10))] * 3, rel=2e-3)
+
+
+def test_lattice_hands_each_missing_corner_the_mean_normal_of_its_samples():
+    lattice = XiLattice(-1.0, 1.0, resolution=2, refresh_every=10)
+    seen = {}
+
+    def xi(corners, frames):
+        for c, f in zip(corners.tolist(), frames.tolist()):
+            seen[tuple(c)] = f
+        return torch.zeros(len(corners))
+
+    pts = torch.tensor([[0.5, 0.5, 0.5], [0.25, 0.75, 0.5]])  # both in the cell [0, 1]^3
+    normals = torch.tensor([[1.0, 0.0, 0.0], [0.0, 1.0, 0.0]])
+    lattice.lookup(pts, xi, normals)
+    assert len(seen) == 8
+    mean = torch.nn.functional.normalize(torch.tensor([1.0, 1.0, 0.0]), dim=0)
+    direction = torch.nn.functional.normalize(torch.tensor(seen[(1.0, 1.0, 1.0)]), dim=0)
+    assert torch.allclose(direction, mean, atol=1e-6)

@@ -67,6 +67,10 @@ def test_features_are_the_hosts_bit_for_bit(kw):
         ours.hash_table.copy_(host.hash_table)
     x = points(3000)
     assert torch.equal(ours(x), host(x))
+    # few points (fewer corner rows than the table: the gather copies only those rows) and many (the table's
+    # transposed copy): both paths
+    assert torch.equal(ours(x[:20]), host(x[:20]))
+    assert torch.equal(ours(points(40000)), host(points(40000)))
     # any batch shape
     assert torch.equal(ours(x.view(30, 100, 3)), host(x.view(30, 100, 3)))
 

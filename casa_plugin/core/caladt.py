@@ -5,6 +5,7 @@ Pure functions on tensors (no nerfstudio):
 * :func:`progress_gate`       g(tau), the piecewise-linear ramp between tau_0 and tau_1;
 * :func:`tangent_basis`       the orthonormal tangent vectors t_1, t_2 of a normal n;
 * :func:`curvature_proxy`     |H_est(x)| = 1/(2 delta) sum_i || n(x) - n(x + delta t_i) ||;
+  :func:`curvature_proxy_framed` the same where n(x) is not known yet (one normal query, a given tangent frame);
 * :func:`xi_from_curvature`   xi(x) = tanh(|H_est(x)| R) (the paper's), and :class:`CurvatureScale`, the length
                               in the tanh (R, a metric scale, or a running quantile: ours);
 * :func:`sharpness_modulation` Psi_H = 1 + g(tau) lambda_H xi^alpha_H   (Eq. adaptive_s: s = s_base Psi_H);
@@ -92,8 +93,35 @@ def curvature_proxy(points: Tensor, normals: Tensor, normal_fn: Callable[[Tensor
     return ((normals - n1).norm(dim=-1) + (normals - n2).norm(dim=-1)) / (2.0 * delta)
 
 
+def curvature_proxy_framed(points: Tensor, frame_normals: Tensor, normal_fn: Callable[[Tensor], Tensor],
+                           delta: float) -> Tensor:
+    """|H_est| at ``points`` whose own normals are not known yet, in ONE batched ``normal_fn`` query.
+
+    The same formula as :func:`curvature_proxy`, 1/(2 delta) sum_i || n(x) - n(x + delta t_i) ||, with n(x) and the
+    two neighbours' normals queried together; the tangent vectors t_i are those of ``frame_normals`` (N,3), an
+    estimate of n(x) known beforehand (the xi lattice hands the mean normal of the samples that touched a corner),
+    instead of n(x) itself. Only the tangential part of a step changes the normal of a distance field, so a frame
+    tilted by an angle theta from n(x) scales each step's term by between cos(theta) and 1 (0.985 at 10 degrees;
+    on a sphere (1 + cos theta) / 2 in all); a plane still gives 0. One query of 3N points instead of one of N and one of 2N: the query's fixed dispatch is paid once.
+    """
+    t1, t2 = tangent_basis(torch.nn.functional.normalize(frame_normals, dim=-1))
+    n = points.shape[0]
+    queried = normal_fn(torch.cat([points, points + delta * t1, points + delta * t2], dim=0))
+    own, n1, n2 = queried[:n], queried[n:2 * n], queried[2 * n:]
+    return ((own - n1).norm(dim=-1) + (own - n2).norm(dim=-1)) / (2.0 * delta)
+
+
 #: the 8 corners of a lattice cell, (dx, dy, dz) in {0, 1}^3, in the order of the trilinear weights below
 _CORNERS = torch.tensor([[i, j, k] for i in (0, 1) for j in (0, 1) for k in (0, 1)], dtype=torch.long)
+_OFFSETS: dict = {}
+
+
+def _corner_offsets(n: int, device) -> Tensor:
+    """(8,) linear-id offsets of a cell's corners from its lowest corner, on a lattice of n corners per axis."""
+    key = (n, str(device))
+    if key not in _OFFSETS:
+        _OFFSETS[key] = ((_CORNERS[:, 0] * n + _CORNERS[:, 1]) * n + _CORNERS[:, 2]).to(device)
+    return _OFFSETS[key]
 
 
 class XiLattice:
@@ -181,8 +209,12 @@ class XiLattice:
         idx = torch.stack([ids // (n * n), (ids // n) % n, ids % n], dim=-1)
         return self.lo + idx.to(torch.float32) * self.spacing
 
-    def lookup(self, points: Tensor, xi_exact: Callable[[Tensor], Tensor]) -> Tensor:
-        """xi at ``points`` (M,3) -> (M,); ``xi_exact`` maps (K,3) corner positions to their exact (K,) xi."""
+    def lookup(self, points: Tensor, xi_exact: Callable[..., Tensor], normals: Optional[Tensor] = None) -> Tensor:
+        """xi at ``points`` (M,3) -> (M,); ``xi_exact`` maps (K,3) corner positions to their exact (K,) xi.
+
+        With ``normals`` (M,3), the points' unit normals, ``xi_exact`` is called as ``xi_exact(corners, frames)``:
+        ``frames`` (K,3) is, per corner to compute, the mean normal of the points that touch it (the tangent frame
+        of :func:`curvature_proxy_framed`, which then needs one normal query instead of two)."""
         if points.shape[0] == 0:
             return points.new_zeros(0)
         device = points.device
@@ -193,17 +225,24 @@ class XiLattice:
         g = ((points - self.lo) / self.spacing).clamp(0.0, self.resolution * (1.0 - 1e-6))
         base = g.floor()
         frac = g - base
-        corners = base.long()[:, None, :] + _CORNERS.to(device)[None]  # (M, 8, 3)
-        ids = (corners[..., 0] * n + corners[..., 1]) * n + corners[..., 2]  # (M, 8)
-        missing = ids[~self.filled[ids]]
-        if missing.numel():
-            missing = torch.unique(missing)
-            new = xi_exact(self.corner_positions(missing).to(points.dtype)).reshape(-1)
-            self.values[missing] = new.to(self.values.dtype)
+        cell = base.long()
+        ids = ((cell[:, 0] * n + cell[:, 1]) * n + cell[:, 2])[:, None] + _corner_offsets(n, device)  # (M, 8)
+        unfilled = ~self.filled[ids]
+        if bool(unfilled.any()):
+            missing, inverse = torch.unique(ids[unfilled], return_inverse=True)
+            positions = self.corner_positions(missing).to(points.dtype)
+            if normals is None:
+                new = xi_exact(positions)
+            else:
+                touching = normals[:, None, :].expand(-1, 8, -1)[unfilled]
+                frames = torch.zeros_like(positions).index_add_(0, inverse, touching.to(positions.dtype))
+                new = xi_exact(positions, frames)
+            self.values[missing] = new.reshape(-1).to(self.values.dtype)
             self.filled[missing] = True
             self.exact_evaluations += int(missing.numel())
         v = self.values[ids].to(points.dtype)  # (M, 8)
-        w = torch.where(_CORNERS.to(device)[None].bool(), frac[:, None, :], 1.0 - frac[:, None, :]).prod(dim=-1)
+        wx, wy, wz = (torch.stack([1.0 - frac[:, a], frac[:, a]], dim=-1) for a in range(3))  # (M, 2) each
+        w = (wx[:, :, None, None] * wy[:, None, :, None] * wz[:, None, None, :]).reshape(-1, 8)  # _CORNERS' order
         return (w * v).sum(dim=-1)
 
 
@@ -326,7 +365,9 @@ class PerRayXi:
 
 @dataclass(frozen=True)
 class LatticeXi:
-    """xi at the near samples interpolated from :class:`XiLattice`, whose corners hold the exact xi."""
+    """xi at the near samples interpolated from :class:`XiLattice`, whose corners hold the exact xi: the paper's
+    |H_est| at the corner, its tangent frame that of the mean normal of the samples touching the corner
+    (:func:`curvature_proxy_framed`: one normal query per step for the corners it computes)."""
 
     lattice: XiLattice
 
@@ -334,10 +375,10 @@ class LatticeXi:
                  normal_fn: Callable[[Tensor], Tensor], delta: float, xi_of: XiOf) -> Tensor:
         xi = torch.zeros_like(sdf)
         if bool(near.any()):
-            def exact(p: Tensor) -> Tensor:
-                return xi_of(curvature_proxy(p, normal_fn(p), normal_fn, delta))
+            def exact(p: Tensor, frames: Tensor) -> Tensor:
+                return xi_of(curvature_proxy_framed(p, frames, normal_fn, delta))
 
-            xi[near] = self.lattice.lookup(points[near], exact)
+            xi[near] = self.lattice.lookup(points[near], exact, normals[near])
         return xi
 
 

@@ -89,7 +89,9 @@ class _Gather(torch.autograd.Function):
     def forward(ctx, table: Tensor, rows: Tensor) -> Tensor:
         ctx.save_for_backward(rows)
         ctx.num_rows = table.shape[0]
-        return table.t().contiguous().index_select(1, rows)
+        if rows.numel() < table.shape[0]:  # few rows (e.g. CALADT's small normal queries): copy only those
+            return table.index_select(0, rows).t().contiguous()
+        return table.t().contiguous().index_select(1, rows)  # many rows: one transposed copy of the table
 
     @staticmethod
     def backward(ctx, grad: Tensor):

@@ -73,21 +73,22 @@ def add_timing_arguments(parser, configs: str, iters: int = 20, warmup: int = 3)
     parser.add_argument("--configs", default=configs)
 
 
-def interleaved_steps(harnesses: Dict[str, object], iters: int, warmup: int, device: str
+def interleaved_steps(harnesses: Dict[str, object], iters: int, warmup: int, device: str, first_step: int = 1
                       ) -> Tuple[Dict[str, List[float]], Dict[str, float]]:
-    """Step every harness once per step, in turn, on the same seeds (machine noise hits all alike):
-    the seconds of each step after ``warmup`` per harness, and (CUDA) each one's peak allocated MiB."""
+    """Step every harness once per step, in turn, on the same seeds (machine noise hits all alike), steps
+    ``first_step``, ``first_step + 1``, ...: the seconds of each step after ``warmup`` per harness, and (CUDA) each
+    one's peak allocated MiB."""
     import torch
 
     times: Dict[str, List[float]] = {name: [] for name in harnesses}
     peaks = {name: 0.0 for name in harnesses}
-    for step in range(1, warmup + iters + 1):
+    for step in range(first_step, first_step + warmup + iters):
         for name, harness in harnesses.items():
             if device == "cuda":
                 torch.cuda.reset_peak_memory_stats()
             elapsed = timed_step(harness, step, device)
             if device == "cuda":
                 peaks[name] = max(peaks[name], torch.cuda.max_memory_allocated() / 2**20)
-            if step > warmup:
+            if step >= first_step + warmup:
                 times[name].append(elapsed)
     return times, peaks
