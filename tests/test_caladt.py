@@ -335,3 +335,62 @@ def test_lattice_hands_each_missing_corner_the_mean_normal_of_its_samples():
     mean = torch.nn.functional.normalize(torch.tensor([1.0, 1.0, 0.0]), dim=0)
     direction = torch.nn.functional.normalize(torch.tensor(seen[(1.0, 1.0, 1.0)]), dim=0)
     assert torch.allclose(direction, mean, atol=1e-6)
+
+
+def test_deferred_filling_computes_the_queued_corners_in_one_call_at_the_fill_step():
+    """fill_every 3: after the lattice's first lookup (computed at once), training lookups at steps 1 and 2 queue
+    the unfilled corners, which count as 0 meanwhile; step 3 computes all of them in one call, after which every
+    lookup equals an immediately filled lattice's."""
+    calls = []
+
+    def xi(corners, frames):
+        calls.append(len(corners))
+        return 0.25 + 0.1 * corners[:, 0] - 0.05 * corners[:, 1] + 0.2 * corners[:, 2]
+
+    a = torch.tensor([[0.5, 0.5, 0.5]])
+    b = torch.tensor([[-0.5, -0.25, 0.75]])
+    normals = torch.tensor([[0.0, 0.0, 1.0]])
+    c = torch.tensor([[0.5, -0.5, -0.5]])
+    lattice = XiLattice(-1.0, 1.0, resolution=2, refresh_every=100, fill_every=3)
+    lattice.begin_step(1)
+    lattice.lookup(c, xi, normals, defer=True)  # the lattice's first lookup: computed at once
+    assert calls == [8]
+    assert lattice.lookup(a, xi, normals, defer=True).tolist() == [pytest.approx(0.075)]  # 2 of 8 corners known
+    lattice.begin_step(2)
+    lattice.lookup(b, xi, normals, defer=True)
+    assert calls == [8] and lattice.pending == 12 and len(lattice) == 8  # 6 + 6 queued entries
+    lattice.begin_step(3)
+    both = torch.cat([a, b])
+    value = lattice.lookup(both, xi, torch.cat([normals, normals]), defer=True)
+    assert calls == [8, 11] and lattice.pending == 0  # the two cells' corners not known yet, in one call
+    immediate = XiLattice(-1.0, 1.0, resolution=2, refresh_every=100)
+    assert torch.allclose(value, immediate.lookup(both, xi, torch.cat([normals, normals])))
+    # not deferred (a render, an evaluation): computed at once whatever the step
+    calls.clear()
+    lattice.begin_step(4)
+    lattice.lookup(torch.tensor([[-0.9, 0.9, -0.9]]), xi, normals)
+    assert calls == [4]
+
+
+def test_a_refreshed_corner_keeps_its_value_until_the_fill_step_and_the_queue_survives_a_checkpoint():
+    values = {"v": 1.0}
+
+    def xi(corners, frames):
+        return torch.full((len(corners),), values["v"])
+
+    pts, normals = torch.tensor([[0.5, 0.5, 0.5]]), torch.tensor([[1.0, 0.0, 0.0]])
+    lattice = XiLattice(-1.0, 1.0, resolution=2, refresh_every=10, fill_every=4)
+    lattice.begin_step(9)
+    assert lattice.lookup(pts, xi, normals, defer=True).tolist() == [1.0]  # the first lookup: at once
+    values["v"] = 0.5
+    lattice.begin_step(10)  # a refresh: the mask is cleared, the values are not
+    assert len(lattice) == 0
+    assert lattice.lookup(pts, xi, normals, defer=True).tolist() == [1.0]  # the pre-refresh value, queued
+    state = lattice.state_dict()
+    restored = XiLattice(-1.0, 1.0, resolution=2, refresh_every=10, fill_every=4)
+    assert restored.load_state_dict(state) and restored.pending == lattice.pending == 8
+    for lat in (lattice, restored):
+        lat.begin_step(11)
+        assert lat.lookup(pts, xi, normals, defer=True).tolist() == [1.0]
+        lat.begin_step(12)
+        assert lat.lookup(pts, xi, normals, defer=True).tolist() == [0.5]  # recomputed at the fill step

@@ -138,6 +138,14 @@ class XiLattice:
     quantity that changes slowly, so an exact value is reused by every sample near that corner until
     the next refresh.
 
+    Deferred filling (``fill_every`` k > 1, lookups with ``defer=True``: training): the corners a lookup finds
+    unfilled are queued and computed together, in one query, at the next step whose number is a multiple of k
+    (:meth:`begin_step`), so that a normal query's fixed cost is paid once per k steps instead of every step.
+    Until then a queued corner contributes the value it had before the last refresh (a refresh clears the
+    mask, not the values), or 0 if no step has computed it yet (Psi_H = 1 there: the host's sharpness), for at
+    most k - 1 steps. k = 1, a lookup without ``defer`` (renders, evaluation) and the lattice's first lookup (the
+    gate's first open step) compute them at once.
+
     Checkpoints carry the filled corners and the refresh period (:meth:`state_dict`; the trainer writes
     them beside the pipeline's state, not in it, so that checkpoints still load strictly into
     ``casa-monosdf``): a resumed run continues with the lattice the interrupted run had. Anything
@@ -148,12 +156,18 @@ class XiLattice:
     between the corners (0, 0, 0) and (1, 0, 0), so xi(x) = (xi_(0,0,0) + xi_(1,0,0)) / 2.
     """
 
-    def __init__(self, lo: float, hi: float, resolution: int, refresh_every: int) -> None:
+    def __init__(self, lo: float, hi: float, resolution: int, refresh_every: int, fill_every: int = 1) -> None:
         if not hi > lo:
             raise ValueError(f"the lattice needs hi > lo, got [{lo}, {hi}]")
-        if resolution < 1 or refresh_every < 1:
-            raise ValueError(f"resolution and refresh_every must be >= 1, got {resolution}, {refresh_every}")
+        if resolution < 1 or refresh_every < 1 or fill_every < 1:
+            raise ValueError(f"resolution, refresh_every and fill_every must be >= 1, got {resolution}, "
+                             f"{refresh_every}, {fill_every}")
         self.lo, self.hi, self.resolution, self.refresh_every = float(lo), float(hi), int(resolution), int(refresh_every)
+        self.fill_every = int(fill_every)
+        self.due = True  # whether deferred lookups compute their unfilled corners now (see begin_step)
+        self.pending_ids: list = []  # queued corner ids (deferred filling), one tensor per lookup
+        self.pending_frames: list = []  # the normals of the samples that touched them, aligned with pending_ids
+        self.started = False  # whether any corner was ever computed (or restored): the first fill is never deferred
         self.spacing = (self.hi - self.lo) / self.resolution
         self.values: Optional[Tensor] = None  # ((resolution + 1)^3,) allocated on the first lookup's device
         self.filled: Optional[Tensor] = None  # same shape, bool
@@ -169,22 +183,36 @@ class XiLattice:
         return 0 if self.filled is None else int(self.filled.sum())
 
     def begin_step(self, step: int) -> None:
-        """Clear the lattice when ``step`` enters a new refresh period (every ``refresh_every`` steps)."""
+        """Clear the lattice when ``step`` enters a new refresh period (every ``refresh_every`` steps); deferred
+        lookups of this step compute the queued corners if ``step`` is a multiple of ``fill_every``."""
         epoch = int(step) // self.refresh_every
         if self.epoch is not None and epoch != self.epoch:
             self.clear()
         self.epoch = epoch
+        self.due = int(step) % self.fill_every == 0
+
+    @property
+    def pending(self) -> int:
+        """Queued corner entries (with repeats) waiting for the next fill step."""
+        return sum(int(t.numel()) for t in self.pending_ids)
 
     def state_dict(self) -> dict:
         """The filled corners (linear ids and values), the refresh period and the lattice's geometry: plain
         tensors and numbers, so that it loads with ``torch.load(weights_only=True)``."""
+        empty_ids, empty = torch.zeros(0, dtype=torch.long), torch.zeros(0, dtype=torch.float32)
         if self.filled is None:
-            ids, values = torch.zeros(0, dtype=torch.long), torch.zeros(0, dtype=torch.float32)
+            ids, values, stale_ids, stale_values = empty_ids, empty, empty_ids, empty
         else:
             ids = self.filled.nonzero().reshape(-1)
             values = self.values[ids]
+            stale_ids = ((self.values != 0) & ~self.filled).nonzero().reshape(-1)  # values kept from before a refresh
+            stale_values = self.values[stale_ids]
+        pending_ids = torch.cat(self.pending_ids).cpu() if self.pending_ids else empty_ids
+        pending_frames = torch.cat(self.pending_frames).float().cpu() if self.pending_frames else empty.reshape(0, 3)
         return {"lo": self.lo, "hi": self.hi, "resolution": self.resolution, "refresh_every": self.refresh_every,
-                "epoch": -1 if self.epoch is None else self.epoch, "ids": ids.cpu(), "values": values.cpu()}
+                "epoch": -1 if self.epoch is None else self.epoch, "ids": ids.cpu(), "values": values.cpu(),
+                "stale_ids": stale_ids.cpu(), "stale_values": stale_values.cpu(), "pending_ids": pending_ids,
+                "pending_frames": pending_frames}
 
     def load_state_dict(self, state: dict, device="cpu") -> bool:
         """Restore :meth:`state_dict`'s corners and refresh period. False, leaving the lattice empty, when
@@ -193,13 +221,25 @@ class XiLattice:
         if geometry != (self.lo, self.hi, self.resolution, self.refresh_every):
             return False
         n = (self.resolution + 1) ** 3
-        ids = state["ids"].to(device=device, dtype=torch.long)
-        if ids.numel() and (int(ids.min()) < 0 or int(ids.max()) >= n):
-            raise ValueError(f"xi lattice state: corner ids outside [0, {n})")
+
+        def corner_ids(key: str) -> Tensor:
+            ids = state.get(key, torch.zeros(0, dtype=torch.long)).to(device=device, dtype=torch.long).reshape(-1)
+            if ids.numel() and (int(ids.min()) < 0 or int(ids.max()) >= n):
+                raise ValueError(f"xi lattice state: corner ids outside [0, {n})")
+            return ids
+
+        ids, stale_ids, pending_ids = corner_ids("ids"), corner_ids("stale_ids"), corner_ids("pending_ids")
+        pending_frames = state.get("pending_frames", torch.zeros(0, 3)).to(device=device, dtype=torch.float32)
+        if pending_frames.shape != (pending_ids.numel(), 3):
+            raise ValueError("xi lattice state: the pending corners and their frames differ in number")
         self.values = torch.zeros(n, dtype=torch.float32, device=device)
         self.filled = torch.zeros(n, dtype=torch.bool, device=device)
+        self.values[stale_ids] = state["stale_values"].to(device=device, dtype=torch.float32)
         self.values[ids] = state["values"].to(device=device, dtype=torch.float32)
         self.filled[ids] = True
+        self.pending_ids = [pending_ids] if pending_ids.numel() else []
+        self.pending_frames = [pending_frames] if pending_ids.numel() else []
+        self.started = bool(ids.numel() or stale_ids.numel() or pending_ids.numel())
         self.epoch = None if int(state["epoch"]) < 0 else int(state["epoch"])
         return True
 
@@ -209,12 +249,14 @@ class XiLattice:
         idx = torch.stack([ids // (n * n), (ids // n) % n, ids % n], dim=-1)
         return self.lo + idx.to(torch.float32) * self.spacing
 
-    def lookup(self, points: Tensor, xi_exact: Callable[..., Tensor], normals: Optional[Tensor] = None) -> Tensor:
+    def lookup(self, points: Tensor, xi_exact: Callable[..., Tensor], normals: Optional[Tensor] = None,
+               defer: bool = False) -> Tensor:
         """xi at ``points`` (M,3) -> (M,); ``xi_exact`` maps (K,3) corner positions to their exact (K,) xi.
 
         With ``normals`` (M,3), the points' unit normals, ``xi_exact`` is called as ``xi_exact(corners, frames)``:
         ``frames`` (K,3) is, per corner to compute, the mean normal of the points that touch it (the tangent frame
-        of :func:`curvature_proxy_framed`, which then needs one normal query instead of two)."""
+        of :func:`curvature_proxy_framed`, which then needs one normal query instead of two). With ``defer``
+        (training) and ``fill_every`` > 1, unfilled corners are queued for the next fill step (class docstring)."""
         if points.shape[0] == 0:
             return points.new_zeros(0)
         device = points.device
@@ -229,21 +271,32 @@ class XiLattice:
         ids = ((cell[:, 0] * n + cell[:, 1]) * n + cell[:, 2])[:, None] + _corner_offsets(n, device)  # (M, 8)
         unfilled = ~self.filled[ids]
         if bool(unfilled.any()):
-            missing, inverse = torch.unique(ids[unfilled], return_inverse=True)
-            positions = self.corner_positions(missing).to(points.dtype)
-            if normals is None:
-                new = xi_exact(positions)
-            else:
-                touching = normals[:, None, :].expand(-1, 8, -1)[unfilled]
-                frames = torch.zeros_like(positions).index_add_(0, inverse, touching.to(positions.dtype))
-                new = xi_exact(positions, frames)
-            self.values[missing] = new.reshape(-1).to(self.values.dtype)
-            self.filled[missing] = True
-            self.exact_evaluations += int(missing.numel())
+            self.pending_ids.append(ids[unfilled])
+            if normals is not None:
+                self.pending_frames.append(normals[:, None, :].expand(-1, 8, -1)[unfilled])
+        if self.pending_ids and (not defer or self.fill_every == 1 or self.due or not self.started):
+            self._fill_pending(xi_exact, points.dtype, with_frames=normals is not None)
         v = self.values[ids].to(points.dtype)  # (M, 8)
         wx, wy, wz = (torch.stack([1.0 - frac[:, a], frac[:, a]], dim=-1) for a in range(3))  # (M, 2) each
         w = (wx[:, :, None, None] * wy[:, None, :, None] * wz[:, None, None, :]).reshape(-1, 8)  # _CORNERS' order
         return (w * v).sum(dim=-1)
+
+    def _fill_pending(self, xi_exact: Callable[..., Tensor], dtype, with_frames: bool) -> None:
+        """Compute every queued corner exactly, in one ``xi_exact`` call, and mark it filled."""
+        queued = torch.cat(self.pending_ids)
+        missing, inverse = torch.unique(queued, return_inverse=True)
+        positions = self.corner_positions(missing).to(dtype)
+        if with_frames and self.pending_frames and sum(len(f) for f in self.pending_frames) == len(queued):
+            touching = torch.cat(self.pending_frames).to(positions.dtype)
+            frames = torch.zeros_like(positions).index_add_(0, inverse, touching)
+            new = xi_exact(positions, frames)
+        else:
+            new = xi_exact(positions)
+        self.values[missing] = new.reshape(-1).to(self.values.dtype)
+        self.filled[missing] = True
+        self.exact_evaluations += int(missing.numel())
+        self.pending_ids, self.pending_frames = [], []
+        self.started = True
 
 
 def xi_from_curvature(h_est: Tensor, radius: float) -> Tensor:
@@ -370,15 +423,18 @@ class LatticeXi:
     (:func:`curvature_proxy_framed`: one normal query per step for the corners it computes)."""
 
     lattice: XiLattice
+    defer: bool = False  # training: the lattice's deferred filling (XiLattice.fill_every)
 
     def __call__(self, points: Tensor, normals: Tensor, sdf: Tensor, near: Tensor,
                  normal_fn: Callable[[Tensor], Tensor], delta: float, xi_of: XiOf) -> Tensor:
         xi = torch.zeros_like(sdf)
         if bool(near.any()):
-            def exact(p: Tensor, frames: Tensor) -> Tensor:
+            def exact(p: Tensor, frames: Optional[Tensor] = None) -> Tensor:
+                if frames is None:  # (a state restored without its queue's frames) the corners' own normals
+                    return xi_of(curvature_proxy(p, normal_fn(p), normal_fn, delta))
                 return xi_of(curvature_proxy_framed(p, frames, normal_fn, delta))
 
-            xi[near] = self.lattice.lookup(points[near], exact, normals[near])
+            xi[near] = self.lattice.lookup(points[near], exact, normals[near], defer=self.defer)
         return xi
 
 
@@ -386,15 +442,17 @@ XiPoints = Union[PerSampleXi, PerRayXi, LatticeXi]
 PER_SAMPLE = PerSampleXi()
 
 
-def xi_points_strategy(name: str, sample_shape: Tuple[int, ...] = (), lattice: Optional[XiLattice] = None) -> XiPoints:
+def xi_points_strategy(name: str, sample_shape: Tuple[int, ...] = (), lattice: Optional[XiLattice] = None,
+                       defer: bool = False) -> XiPoints:
     """The strategy for ``xi-points`` ``name``: 'per-sample'; 'per-ray' for samples shaped (rays, samples, 1)
-    (any other shape, e.g. mesh vertices, is evaluated per sample); 'lattice' with the field's lattice."""
+    (any other shape, e.g. mesh vertices, is evaluated per sample); 'lattice' with the field's lattice (``defer``:
+    its deferred filling, in training)."""
     if name not in XI_POINTS:
         raise ValueError(f"unknown xi-points '{name}' (expected one of {', '.join(XI_POINTS)})")
     if name == "lattice":
         if lattice is None:
             raise ValueError("xi-points 'lattice' needs the field's XiLattice")
-        return LatticeXi(lattice)
+        return LatticeXi(lattice, defer)
     if name == "per-ray" and len(sample_shape) == 3:
         return PerRayXi(int(sample_shape[0]), int(sample_shape[1]))
     return PER_SAMPLE

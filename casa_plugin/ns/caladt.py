@@ -85,6 +85,10 @@ class CaladtConfig:
     lattice_refresh: int = 500
     """'lattice': the lattice is cleared (its corners recomputed on demand) every this many training steps
     (bench/caladt_overhead.py measures what a refresh interval amortises)."""
+    lattice_fill_every: int = 4
+    """'lattice', in training: the corners that steps find not yet computed are queued and computed together,
+    in one normal query, every this many steps; meanwhile a queued corner keeps its value from before the last
+    refresh, or 0 if it never had one (1 = at once, every step; renders and evaluation always compute at once)."""
     radius: Optional[float] = None
     """R, radius of the scene's bounding sphere in the field frame; None = the dataset's scene_box radius
     (meta_data.json scene_box.radius), else the half-diagonal of the scene box."""
@@ -132,8 +136,8 @@ class CaladtSDFField(CasaSDFField):
         self.caladt_band = float(band)
         self.xi_scale = CurvatureScale(config.xi_scale, radius=float(radius), length=config.curvature_scale_m * metre,
                                        quantile=config.xi_quantile)
-        self.xi_lattice = XiLattice(bounds[0], bounds[1], config.lattice_resolution, config.lattice_refresh) \
-            if config.xi_points == "lattice" else None
+        self.xi_lattice = XiLattice(bounds[0], bounds[1], config.lattice_resolution, config.lattice_refresh,
+                                    config.lattice_fill_every) if config.xi_points == "lattice" else None
 
     def checkpoint_extras(self) -> Dict[str, object]:
         """The field's own checkpoint entries, beside the pipeline's state (so that checkpoints still load strictly
@@ -266,7 +270,7 @@ class CaladtSDFField(CasaSDFField):
                 points, sdf.detach(), normals, self.normals_no_graph,
                 band=self.caladt_band, delta=cfg.delta_rel * self.caladt_radius, radius=self.caladt_radius,
                 gate=self.gate, lambda_h=cfg.lambda_h, alpha_h=cfg.alpha_h, signal=cfg.signal, xi_signal=xi_signal,
-                xi_points=xi_points_strategy(cfg.xi_points, tuple(sdf.shape), self.xi_lattice),
+                xi_points=xi_points_strategy(cfg.xi_points, tuple(sdf.shape), self.xi_lattice, defer=self.training),
                 xi_constant=cfg.xi_constant,
                 xi_of=self.xi_scale if self.training else self.xi_scale.frozen,
             )
