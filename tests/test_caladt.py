@@ -394,3 +394,13 @@ def test_a_refreshed_corner_keeps_its_value_until_the_fill_step_and_the_queue_su
         assert lat.lookup(pts, xi, normals, defer=True).tolist() == [1.0]
         lat.begin_step(12)
         assert lat.lookup(pts, xi, normals, defer=True).tolist() == [0.5]  # recomputed at the fill step
+
+
+def test_a_lattice_state_of_the_earlier_format_still_loads():
+    """A checkpoint written before the fill queue (only the filled corners) restores them, with an empty queue."""
+    lattice = XiLattice(-1.0, 1.0, resolution=4, refresh_every=10)
+    lattice.lookup(torch.tensor([[0.1, 0.2, 0.3]]), lambda p: torch.sigmoid(p.sum(dim=-1)))
+    state = {k: v for k, v in lattice.state_dict().items() if k in ("lo", "hi", "resolution", "refresh_every",
+                                                                        "epoch", "ids", "values")}
+    restored = XiLattice(-1.0, 1.0, resolution=4, refresh_every=10, fill_every=4)
+    assert restored.load_state_dict(state) and len(restored) == 8 and restored.pending == 0 and restored.started

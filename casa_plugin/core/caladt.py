@@ -10,7 +10,7 @@ Pure functions on tensors (no nerfstudio):
                               in the tanh (R, a metric scale, or a running quantile: ours);
 * :func:`sharpness_modulation` Psi_H = 1 + g(tau) lambda_H xi^alpha_H   (Eq. adaptive_s: s = s_base Psi_H);
 * :class:`XiLattice`          a lazily filled lattice of exact xi values, looked up trilinearly
-                              (the amortised evaluation of the per-sample xi(x));
+                              (the amortised evaluation of the per-sample xi(x); in :mod:`casa_plugin.core.xi_lattice`);
 * :func:`xi_points_strategy`  where |H_est| is evaluated (``xi-points``): :class:`PerSampleXi` (the paper's),
                               :class:`PerRayXi` or :class:`LatticeXi`, one value handed to :func:`caladt_modulation`.
 """
@@ -22,6 +22,8 @@ from typing import Callable, Literal, Optional, Tuple, Union, get_args
 
 import torch
 from torch import Tensor
+
+from casa_plugin.core.xi_lattice import XiLattice
 
 #: the paper's CALADT defaults: modulation strength lambda_H and exponent alpha_H; the gate opens
 #: between tau_0 and tau_1; xi is evaluated within BAND_M metres of the surface; the finite-difference
@@ -109,194 +111,6 @@ def curvature_proxy_framed(points: Tensor, frame_normals: Tensor, normal_fn: Cal
     queried = normal_fn(torch.cat([points, points + delta * t1, points + delta * t2], dim=0))
     own, n1, n2 = queried[:n], queried[n:2 * n], queried[2 * n:]
     return ((own - n1).norm(dim=-1) + (own - n2).norm(dim=-1)) / (2.0 * delta)
-
-
-#: the 8 corners of a lattice cell, (dx, dy, dz) in {0, 1}^3, in the order of the trilinear weights below
-_CORNERS = torch.tensor([[i, j, k] for i in (0, 1) for j in (0, 1) for k in (0, 1)], dtype=torch.long)
-_OFFSETS: dict = {}
-
-
-def _corner_offsets(n: int, device) -> Tensor:
-    """(8,) linear-id offsets of a cell's corners from its lowest corner, on a lattice of n corners per axis."""
-    key = (n, str(device))
-    if key not in _OFFSETS:
-        _OFFSETS[key] = ((_CORNERS[:, 0] * n + _CORNERS[:, 1]) * n + _CORNERS[:, 2]).to(device)
-    return _OFFSETS[key]
-
-
-class XiLattice:
-    """xi(x) from a lattice of exact values, filled lazily, looked up trilinearly.
-
-    The lattice spans ``[lo, hi]^3`` with ``resolution`` cells per axis (spacing h = (hi - lo) / resolution).
-    A lookup at points x finds the 8 corners of each point's cell; corners not yet filled are
-    computed EXACTLY (``xi_exact`` at the corner positions: the paper's |H_est| and tanh) and kept;
-    xi(x) = sum_c w_c(x) xi_c with the trilinear weights w_c. Only corners that near-surface samples
-    touch are ever computed; they are stored in a dense array of (resolution + 1)^3 values with a
-    "filled" mask (5 bytes per corner: 1.4 MB at the default 64^3, 85 MB at 256^3), so a lookup is
-    plain indexing, with no sort or search over the stored corners. The values are refreshed by
-    clearing the mask every ``refresh_every`` steps (:meth:`begin_step`): xi is a stop-gradient
-    quantity that changes slowly, so an exact value is reused by every sample near that corner until
-    the next refresh.
-
-    Deferred filling (``fill_every`` k > 1, lookups with ``defer=True``: training): the corners a lookup finds
-    unfilled are queued and computed together, in one query, at the next step whose number is a multiple of k
-    (:meth:`begin_step`), so that a normal query's fixed cost is paid once per k steps instead of every step.
-    Until then a queued corner contributes the value it had before the last refresh (a refresh clears the
-    mask, not the values), or 0 if no step has computed it yet (Psi_H = 1 there: the host's sharpness), for at
-    most k - 1 steps. k = 1, a lookup without ``defer`` (renders, evaluation) and the lattice's first lookup (the
-    gate's first open step) compute them at once.
-
-    Checkpoints carry the filled corners and the refresh period (:meth:`state_dict`; the trainer writes
-    them beside the pipeline's state, not in it, so that checkpoints still load strictly into
-    ``casa-monosdf``): a resumed run continues with the lattice the interrupted run had. Anything
-    else that loads a field (evaluation, mesh extraction) starts with an empty lattice and fills it
-    from the loaded field, which is what a refresh does anyway.
-
-    Example: resolution 2 on [-1, 1]^3 has corners at -1, 0, 1 per axis; a point at (0.5, 0, 0) is half-way
-    between the corners (0, 0, 0) and (1, 0, 0), so xi(x) = (xi_(0,0,0) + xi_(1,0,0)) / 2.
-    """
-
-    def __init__(self, lo: float, hi: float, resolution: int, refresh_every: int, fill_every: int = 1) -> None:
-        if not hi > lo:
-            raise ValueError(f"the lattice needs hi > lo, got [{lo}, {hi}]")
-        if resolution < 1 or refresh_every < 1 or fill_every < 1:
-            raise ValueError(f"resolution, refresh_every and fill_every must be >= 1, got {resolution}, "
-                             f"{refresh_every}, {fill_every}")
-        self.lo, self.hi, self.resolution, self.refresh_every = float(lo), float(hi), int(resolution), int(refresh_every)
-        self.fill_every = int(fill_every)
-        self.due = True  # whether deferred lookups compute their unfilled corners now (see begin_step)
-        self.pending_ids: list = []  # queued corner ids (deferred filling), one tensor per lookup
-        self.pending_frames: list = []  # the normals of the samples that touched them, aligned with pending_ids
-        self.started = False  # whether any corner was ever computed (or restored): the first fill is never deferred
-        self.spacing = (self.hi - self.lo) / self.resolution
-        self.values: Optional[Tensor] = None  # ((resolution + 1)^3,) allocated on the first lookup's device
-        self.filled: Optional[Tensor] = None  # same shape, bool
-        self.epoch: Optional[int] = None
-        self.exact_evaluations = 0  # corners computed exactly since construction (diagnostics, benchmarks)
-
-    def clear(self) -> None:
-        if self.filled is not None:
-            self.filled.zero_()
-
-    def __len__(self) -> int:
-        """Corners filled now."""
-        return 0 if self.filled is None else int(self.filled.sum())
-
-    def begin_step(self, step: int) -> None:
-        """Clear the lattice when ``step`` enters a new refresh period (every ``refresh_every`` steps); deferred
-        lookups of this step compute the queued corners if ``step`` is a multiple of ``fill_every``."""
-        epoch = int(step) // self.refresh_every
-        if self.epoch is not None and epoch != self.epoch:
-            self.clear()
-        self.epoch = epoch
-        self.due = int(step) % self.fill_every == 0
-
-    @property
-    def pending(self) -> int:
-        """Queued corner entries (with repeats) waiting for the next fill step."""
-        return sum(int(t.numel()) for t in self.pending_ids)
-
-    def state_dict(self) -> dict:
-        """The filled corners (linear ids and values), the refresh period and the lattice's geometry: plain
-        tensors and numbers, so that it loads with ``torch.load(weights_only=True)``."""
-        empty_ids, empty = torch.zeros(0, dtype=torch.long), torch.zeros(0, dtype=torch.float32)
-        if self.filled is None:
-            ids, values, stale_ids, stale_values = empty_ids, empty, empty_ids, empty
-        else:
-            ids = self.filled.nonzero().reshape(-1)
-            values = self.values[ids]
-            stale_ids = ((self.values != 0) & ~self.filled).nonzero().reshape(-1)  # values kept from before a refresh
-            stale_values = self.values[stale_ids]
-        pending_ids = torch.cat(self.pending_ids).cpu() if self.pending_ids else empty_ids
-        pending_frames = torch.cat(self.pending_frames).float().cpu() if self.pending_frames else empty.reshape(0, 3)
-        return {"lo": self.lo, "hi": self.hi, "resolution": self.resolution, "refresh_every": self.refresh_every,
-                "epoch": -1 if self.epoch is None else self.epoch, "ids": ids.cpu(), "values": values.cpu(),
-                "stale_ids": stale_ids.cpu(), "stale_values": stale_values.cpu(), "pending_ids": pending_ids,
-                "pending_frames": pending_frames}
-
-    def load_state_dict(self, state: dict, device="cpu") -> bool:
-        """Restore :meth:`state_dict`'s corners and refresh period. False, leaving the lattice empty, when
-        ``state`` was written for another lattice (bounds, resolution or refresh period differ)."""
-        geometry = (float(state["lo"]), float(state["hi"]), int(state["resolution"]), int(state["refresh_every"]))
-        if geometry != (self.lo, self.hi, self.resolution, self.refresh_every):
-            return False
-        n = (self.resolution + 1) ** 3
-
-        def corner_ids(key: str) -> Tensor:
-            ids = state.get(key, torch.zeros(0, dtype=torch.long)).to(device=device, dtype=torch.long).reshape(-1)
-            if ids.numel() and (int(ids.min()) < 0 or int(ids.max()) >= n):
-                raise ValueError(f"xi lattice state: corner ids outside [0, {n})")
-            return ids
-
-        ids, stale_ids, pending_ids = corner_ids("ids"), corner_ids("stale_ids"), corner_ids("pending_ids")
-        pending_frames = state.get("pending_frames", torch.zeros(0, 3)).to(device=device, dtype=torch.float32)
-        if pending_frames.shape != (pending_ids.numel(), 3):
-            raise ValueError("xi lattice state: the pending corners and their frames differ in number")
-        self.values = torch.zeros(n, dtype=torch.float32, device=device)
-        self.filled = torch.zeros(n, dtype=torch.bool, device=device)
-        self.values[stale_ids] = state["stale_values"].to(device=device, dtype=torch.float32)
-        self.values[ids] = state["values"].to(device=device, dtype=torch.float32)
-        self.filled[ids] = True
-        self.pending_ids = [pending_ids] if pending_ids.numel() else []
-        self.pending_frames = [pending_frames] if pending_ids.numel() else []
-        self.started = bool(ids.numel() or stale_ids.numel() or pending_ids.numel())
-        self.epoch = None if int(state["epoch"]) < 0 else int(state["epoch"])
-        return True
-
-    def corner_positions(self, ids: Tensor) -> Tensor:
-        """(K,) linear corner ids -> (K, 3) positions."""
-        n = self.resolution + 1
-        idx = torch.stack([ids // (n * n), (ids // n) % n, ids % n], dim=-1)
-        return self.lo + idx.to(torch.float32) * self.spacing
-
-    def lookup(self, points: Tensor, xi_exact: Callable[..., Tensor], normals: Optional[Tensor] = None,
-               defer: bool = False) -> Tensor:
-        """xi at ``points`` (M,3) -> (M,); ``xi_exact`` maps (K,3) corner positions to their exact (K,) xi.
-
-        With ``normals`` (M,3), the points' unit normals, ``xi_exact`` is called as ``xi_exact(corners, frames)``:
-        ``frames`` (K,3) is, per corner to compute, the mean normal of the points that touch it (the tangent frame
-        of :func:`curvature_proxy_framed`, which then needs one normal query instead of two). With ``defer``
-        (training) and ``fill_every`` > 1, unfilled corners are queued for the next fill step (class docstring)."""
-        if points.shape[0] == 0:
-            return points.new_zeros(0)
-        device = points.device
-        n = self.resolution + 1
-        if self.values is None or self.values.device != device:
-            self.values = torch.zeros(n ** 3, dtype=torch.float32, device=device)
-            self.filled = torch.zeros(n ** 3, dtype=torch.bool, device=device)
-        g = ((points - self.lo) / self.spacing).clamp(0.0, self.resolution * (1.0 - 1e-6))
-        base = g.floor()
-        frac = g - base
-        cell = base.long()
-        ids = ((cell[:, 0] * n + cell[:, 1]) * n + cell[:, 2])[:, None] + _corner_offsets(n, device)  # (M, 8)
-        unfilled = ~self.filled[ids]
-        if bool(unfilled.any()):
-            self.pending_ids.append(ids[unfilled])
-            if normals is not None:
-                self.pending_frames.append(normals[:, None, :].expand(-1, 8, -1)[unfilled])
-        if self.pending_ids and (not defer or self.fill_every == 1 or self.due or not self.started):
-            self._fill_pending(xi_exact, points.dtype, with_frames=normals is not None)
-        v = self.values[ids].to(points.dtype)  # (M, 8)
-        wx, wy, wz = (torch.stack([1.0 - frac[:, a], frac[:, a]], dim=-1) for a in range(3))  # (M, 2) each
-        w = (wx[:, :, None, None] * wy[:, None, :, None] * wz[:, None, None, :]).reshape(-1, 8)  # _CORNERS' order
-        return (w * v).sum(dim=-1)
-
-    def _fill_pending(self, xi_exact: Callable[..., Tensor], dtype, with_frames: bool) -> None:
-        """Compute every queued corner exactly, in one ``xi_exact`` call, and mark it filled."""
-        queued = torch.cat(self.pending_ids)
-        missing, inverse = torch.unique(queued, return_inverse=True)
-        positions = self.corner_positions(missing).to(dtype)
-        if with_frames and self.pending_frames and sum(len(f) for f in self.pending_frames) == len(queued):
-            touching = torch.cat(self.pending_frames).to(positions.dtype)
-            frames = torch.zeros_like(positions).index_add_(0, inverse, touching)
-            new = xi_exact(positions, frames)
-        else:
-            new = xi_exact(positions)
-        self.values[missing] = new.reshape(-1).to(self.values.dtype)
-        self.filled[missing] = True
-        self.exact_evaluations += int(missing.numel())
-        self.pending_ids, self.pending_frames = [], []
-        self.started = True
 
 
 def xi_from_curvature(h_est: Tensor, radius: float) -> Tensor:
