@@ -167,13 +167,21 @@ def _checkpoints(folder: Path):
     return sorted(folder.rglob("step-*.ckpt"))
 
 
+def _ctrl_c_reaches_it() -> None:
+    """preexec_fn: the child starts with SIGINT's default action and unblocked, as a command typed in a terminal
+    does, whatever the test worker that starts it inherited (a worker can run with SIGINT ignored or blocked)."""
+    signal.signal(signal.SIGINT, signal.SIG_DFL)
+    signal.pthread_sigmask(signal.SIG_UNBLOCK, {signal.SIGINT})
+
+
 SLOW_ENOUGH = ["--max-num-iterations", "60", "--optimizers.fields.scheduler.max-steps", "60", "--steps-per-save", "5"]
 
 
 @pytest.mark.slow
 def test_ctrl_c_stops_casa_train_with_130_and_names_the_checkpoint(tiny_dataset, tmp_path):
     argv = [*CASA, *map(str, train_argv(tiny_dataset, tmp_path / "out", *SLOW_ENOUGH))]
-    proc = subprocess.Popen(argv, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    proc = subprocess.Popen(argv, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                            preexec_fn=_ctrl_c_reaches_it)
     _wait_for(lambda: _checkpoints(tmp_path / "out"), 120, "the first checkpoint")
     proc.send_signal(signal.SIGINT)
     out, err = proc.communicate(timeout=60)
@@ -234,7 +242,7 @@ def test_ctrl_c_under_ablate_is_never_a_result_and_is_resumed(tiny_with_caches, 
     out = tmp_path / "abl"
     # a new process group, as a terminal's foreground job: Ctrl-C reaches the runner and its child
     a = subprocess.Popen(_ablate_argv(data, out), stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
-                         start_new_session=True)
+                         start_new_session=True, preexec_fn=_ctrl_c_reaches_it)
     _wait_for(lambda: _checkpoints(out / "runs"), 180, "the first checkpoint")
     os.killpg(a.pid, signal.SIGINT)
     _, err = a.communicate(timeout=60)
