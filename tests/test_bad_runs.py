@@ -218,6 +218,18 @@ def test_non_finite_loss_stops_training_and_writes_no_checkpoint(tiny_dataset, t
     assert not list((tmp_path / "out").rglob("*.ckpt"))
 
 
+@pytest.mark.parametrize("flags, words", [
+    (["--pipeline.model.caladt.lattice-fill-every", "0"], ["lattice-fill-every", ">= 1", "got 0"]),
+    (["--pipeline.model.caladt.lattice-refresh", "0"], ["lattice-refresh", ">= 1"]),
+    (["--pipeline.model.caladt.tau-0", "0.7"], ["tau-0 must be below tau-1", "0.7"]),
+])
+def test_bad_caladt_settings_are_one_line_before_training(flags, words, tiny_dataset, tmp_path, capsys):
+    code, _, err = run_casa(train_argv(tiny_dataset, tmp_path / "out", "--max-num-iterations", "2", *flags,
+                                       method="casa-sdf"), capsys)
+    assert_one_clear_line(code, err, exit_codes.REFUSED, words)
+    assert not list((tmp_path / "out").rglob("*.ckpt"))
+
+
 def _fake_trainer(tmp_path: Path, value: float):
     """A CasaTrainer with just what its checks and save_checkpoint touch."""
     from types import SimpleNamespace

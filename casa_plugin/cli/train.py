@@ -45,11 +45,16 @@ def add_parser(subparsers) -> None:
 
 
 def validate_training_data(config) -> None:
-    """The dataset check of :func:`casa_plugin.experiments.stages.validate_training_data`, as a CasaError."""
+    """The settings' check (CALADT's) and the dataset check of
+    :func:`casa_plugin.experiments.stages.validate_training_data`, as a CasaError."""
     from casa_plugin.cli import CasaError
     from casa_plugin.dataset.validate import DataFormatError
     from casa_plugin.experiments import stages
 
+    caladt = getattr(config.pipeline.model, "caladt", None)
+    problem = caladt.problem() if caladt is not None else None
+    if problem:
+        raise CasaError(problem)
     try:
         stages.validate_training_data(config)
     except DataFormatError as err:

@@ -176,7 +176,7 @@ class XiLattice:
             self.pending_ids.append(ids[unfilled])
             if normals is not None:
                 self.pending_frames.append(normals[:, None, :].expand(-1, 8, -1)[unfilled])
-        if self.pending_ids and (not defer or self.fill_every == 1 or self.due or not self.started):
+        if self.pending_ids and (not defer or self.due or not self.started):  # due: every step when fill_every = 1
             self._fill_pending(xi_exact, points.dtype, with_frames=normals is not None)
         v = self.values[ids].to(points.dtype)  # (M, 8)
         wx, wy, wz = (torch.stack([1.0 - frac[:, a], frac[:, a]], dim=-1) for a in range(3))  # (M, 2) each

@@ -89,6 +89,17 @@ class CaladtConfig:
     """'lattice', in training: the corners that steps find not yet computed are queued and computed together,
     in one normal query, every this many steps; meanwhile a queued corner keeps its value from before the last
     refresh, or 0 if it never had one (1 = at once, every step; renders and evaluation always compute at once)."""
+    def problem(self) -> Optional[str]:
+        """What is wrong with these settings, in one line naming the flag, or None (checked before training)."""
+        for flag in ("lattice-resolution", "lattice-refresh", "lattice-fill-every"):
+            value = getattr(self, flag.replace("-", "_"))
+            if int(value) < 1:
+                return f"--pipeline.model.caladt.{flag} must be an integer >= 1 (got {value})"
+        if not self.tau_0 < self.tau_1:
+            return (f"--pipeline.model.caladt.tau-0 must be below tau-1 (got {self.tau_0} and {self.tau_1}): the gate "
+                    "opens between them")
+        return None
+
     radius: Optional[float] = None
     """R, radius of the scene's bounding sphere in the field frame; None = the dataset's scene_box radius
     (meta_data.json scene_box.radius), else the half-diagonal of the scene box."""
