@@ -282,6 +282,33 @@ def test_curve_evaluates_intermediate_checkpoints(tiny_with_caches, tmp_path):
     assert not list((out / "runs").rglob("curve/mesh-*.ply"))  # intermediate meshes are not kept
 
 
+def test_the_curve_figure_has_a_panel_per_measured_column(tmp_path):
+    """F, high-frequency F and thin-part recall each get a panel; a column no run measured gets none; the
+    csv keeps every point, the mean over seeds is what a panel plots."""
+    from PIL import Image
+
+    table = {"table": "thin", "rows": [{"name": "A"}, {"name": "B"}]}
+
+    def point(step, f, thin):
+        return {"step": step, "fscore": f, "fscore_planar": f, "fscore_high_frequency": f / 2, "thin_recall": thin}
+
+    statuses = {"A": [{"state": "finished", "seed": 0, "curve": [point(9, 0.5, 0.2), point(19, 0.7, 0.3)]},
+                      {"state": "failed", "seed": 1, "curve": [point(9, 0.9, 0.9)]}],
+                "B": [{"state": "finished", "seed": 0, "curve": [point(19, 0.6, 0.4)]}]}
+    path = ablation_report.write_curve(table, statuses, tmp_path)
+    with path.open() as handle:
+        records = list(csv.DictReader(handle))
+    assert [(r["row"], r["seed"], r["step"]) for r in records] == [("A", "0", "9"), ("A", "0", "19"), ("B", "0", "19")]
+    wide = Image.open(path.with_suffix(".png")).size[0]
+    for runs in statuses.values():
+        for run in runs:
+            for p in run["curve"]:
+                p["thin_recall"] = None
+    narrow = Image.open(ablation_report.write_curve(table, statuses, tmp_path).with_suffix(".png")).size[0]
+    assert abs(wide / narrow - 1.5) < 0.02  # three panels, then two
+    assert ablation_report.write_curve(table, {"A": [], "B": []}, tmp_path / "none") is None
+
+
 def test_curve_every_must_be_positive(tiny_dataset, tmp_path, capsys):
     from casa_plugin.cli import main as casa_main
 

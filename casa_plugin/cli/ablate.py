@@ -46,7 +46,7 @@ def add_parser(subparsers) -> None:
                         "earlier results)")
     p.add_argument("--curve-every", type=int, default=None, metavar="N",
                    help="also mesh and evaluate every N-th step's checkpoint: OUT/<table>_curve.csv and .png "
-                        "(F-score against iterations)")
+                        "(F-score, high-frequency F, thin-part recall against iterations)")
     p.add_argument("--wait", action="store_true",
                    help="when another casa ablate holds --output, wait for it instead of refusing")
     p.add_argument("--report-only", action="store_true",

@@ -24,7 +24,8 @@ the process was killed; ``interrupted``: Ctrl-C). Work is never done twice, and 
   when the runner dies, even of SIGKILL), and the next run resumes it.
 
 With ``curve_every`` the runs keep a checkpoint every N steps, and each one is meshed and evaluated
-too: ``OUT/<table>_curve.csv`` and ``.png`` hold F-score against iterations (mean over seeds).
+too: ``OUT/<table>_curve.csv`` and ``.png`` hold F-score, high-frequency F and thin-part
+recall against iterations (mean over seeds).
 """
 
 from __future__ import annotations

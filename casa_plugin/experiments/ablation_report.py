@@ -1,6 +1,6 @@
 """What ``casa ablate`` writes: ``OUT/<table>.md`` / ``.csv`` (mean and spread over seeds of the paper's
 columns, regional and thin-part scores, prior mass, the commands, the machine) and ``OUT/<table>_curve.csv``
-/ ``.png`` (F-score against iterations)."""
+/ ``.png`` (F-score, high-frequency F and thin-part recall against iterations)."""
 
 from __future__ import annotations
 
@@ -138,9 +138,14 @@ def write_table(table: Dict, statuses: Dict[str, List[Dict]], out: Path, header:
     return path
 
 
+#: the curve figure's panels: (curve.csv column, axis label); a panel whose column no run has is left out
+CURVE_PANELS = (("fscore", "F-score (5 cm)"), ("fscore_high_frequency", "high-frequency F"),
+                ("thin_recall", "thin-part recall"))
+
+
 def write_curve(table: Dict, statuses: Dict[str, List[Dict]], out: Path) -> Optional[Path]:
-    """``OUT/<table>_curve.csv`` (every row, seed and evaluated step) and ``_curve.png`` (F-score against
-    iterations, mean over seeds, one line per row); None when no run has a curve."""
+    """``OUT/<table>_curve.csv`` (every row, seed and evaluated step) and ``_curve.png`` (F-score, high-frequency F and
+    thin-part recall against iterations, mean over seeds, one line per row); None when no run has a curve."""
     records = [{"row": row["name"], "seed": r["seed"], **point} for row in table["rows"]
                for r in statuses[row["name"]] if r.get("state") == "finished" for point in r.get("curve") or ()]
     if not records:
@@ -155,21 +160,25 @@ def write_curve(table: Dict, statuses: Dict[str, List[Dict]], out: Path) -> Opti
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    fig, ax = plt.subplots(figsize=(6.4, 4.0))
-    for name in dict.fromkeys(r["row"] for r in records):
-        by_step: Dict[int, List[float]] = {}
-        for r in records:
-            if r["row"] == name:
-                by_step.setdefault(r["step"] + 1, []).append(r["fscore"])
-        steps = sorted(by_step)
-        seeds = max(len(v) for v in by_step.values())
-        ax.plot(steps, [statistics.mean(by_step[s]) for s in steps], marker="o",
-                label=f"{name} ({seeds} seed{'s' if seeds > 1 else ''})")
-    ax.set_xlabel("iterations")
-    ax.set_ylabel("F-score (5 cm)")
-    ax.set_title(f"{table['table']} table: F-score against iterations (mean over seeds)", fontsize=9)
-    ax.grid(alpha=0.3)
-    ax.legend(fontsize=8)
+    panels = [(key, label) for key, label in CURVE_PANELS if any(r.get(key) is not None for r in records)]
+    fig, axes = plt.subplots(1, len(panels), figsize=(4.2 * len(panels), 4.0), squeeze=False)
+    for ax, (key, label) in zip(axes[0], panels):
+        for name in dict.fromkeys(r["row"] for r in records):
+            by_step: Dict[int, List[float]] = {}
+            for r in records:
+                if r["row"] == name and r.get(key) is not None:
+                    by_step.setdefault(r["step"] + 1, []).append(r[key])
+            steps = sorted(by_step)
+            if not steps:
+                continue
+            seeds = max(len(v) for v in by_step.values())
+            ax.plot(steps, [statistics.mean(by_step[s]) for s in steps], marker="o",
+                    label=f"{name} ({seeds} seed{'s' if seeds > 1 else ''})")
+        ax.set_xlabel("iterations")
+        ax.set_ylabel(label)
+        ax.grid(alpha=0.3)
+    axes[0][0].legend(fontsize=8)
+    fig.suptitle(f"{table['table']} table: against iterations (mean over seeds)", fontsize=9)
     fig.tight_layout()
     fig.savefig(path.with_suffix(".png"), dpi=120)
     plt.close(fig)
