@@ -7,9 +7,11 @@ more entry (``register_report``), each with its own arguments::
     casa report annealing   --data DIR --output fig.png             # w_prior(tau) of Eq. saua
     casa report sharpness   --load-config RUN/config.yml            # the mesh coloured by s(x)
     casa report run         RUN_DIR [--reference METRICS.json]      # one HTML page of a run
+    casa report priors      --data DIR [--output PRIORS.json]       # the depth prior's error vs sensor depth
 
 The figures themselves are drawn in the library (``casa_plugin.experiments.figures``,
-``casa_plugin.ns.sharpness_report``, ``casa_plugin.experiments.run_page``); this module parses and prints.
+``casa_plugin.ns.sharpness_report``, ``casa_plugin.experiments.run_page``, ``casa_plugin.evaluation.prior_error``);
+this module parses and prints.
 """
 
 from __future__ import annotations
@@ -197,3 +199,49 @@ def run_run(args: argparse.Namespace) -> int:
 register_report("run", ReportKind(
     help="one self-contained HTML page of a run: metrics, error maps (still and 3D), mesh, curve, SAUA, sharpness",
     add_arguments=_run_args, run=run_run))
+
+
+# -------------------------------------------------------------------------- priors
+def _priors_args(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--data", required=True, type=Path, metavar="DIR", help="dataset root (folder of meta_data.json)")
+    p.add_argument("--output", "-o", type=Path, default=None, metavar="PRIORS.json",
+                   help="also write the numbers as json (default: print only)")
+    p.add_argument("--low-frequency-degree", type=int, default=None, metavar="N",
+                   help="total degree of the per-image polynomial counted as a smooth, global error (default: 3)")
+
+
+def run_priors(args: argparse.Namespace) -> int:
+    """The depth prior's error against sensor depth after a per-image scale and shift, and how much of it is a
+    smooth global bias (docstring of ``casa_plugin.evaluation.prior_error``)."""
+    from casa_plugin.cli import CasaError
+    from casa_plugin.dataset.validate import META_NAME, DataFormatError, read_meta
+    from casa_plugin.evaluation.prior_error import LOW_FREQUENCY_DEGREE, dataset_prior_depth_error, wrong_prior_share
+    from casa_plugin.fileio import atomic_write_json
+
+    degree = LOW_FREQUENCY_DEGREE if args.low_frequency_degree is None else args.low_frequency_degree
+    if not 0 <= degree <= 8:
+        raise CasaError(f"--low-frequency-degree {degree}: must be in 0..8 (the default, 3, is a gently bent room)")
+    try:
+        summary = dataset_prior_depth_error(args.data, degree).as_dict()
+        wrong = wrong_prior_share(read_meta(args.data, check_files=False))
+    except (DataFormatError, ValueError, FileNotFoundError) as err:
+        raise CasaError(str(err)) from None
+    summary["low_frequency_degree"] = degree
+    if wrong is not None:
+        summary["wrong_prior_share"] = wrong
+    print(f"casa report: depth prior vs sensor depth, per-image scale and shift, {summary['images']} images, "
+          f"{summary['pixels']} pixels of {args.data / META_NAME}")
+    print(f"casa report: |error| median {summary['median_m'] * 100:.2f} cm, p90 {summary['p90_m'] * 100:.2f} cm, "
+          f"rms {summary['rms_m'] * 100:.2f} cm")
+    print(f"casa report: low-frequency share {summary['low_frequency_share']:.3f} (rms {summary['low_frequency_rms_m'] * 100:.2f} cm "
+          f"in a degree-{degree} polynomial per image, {summary['local_rms_m'] * 100:.2f} cm local)"
+          + (f"; wrong-prior pixels {wrong * 100:.1f} % (casa synth)" if wrong is not None else ""))
+    if args.output is not None:
+        atomic_write_json(args.output, summary)
+        print(f"casa report: wrote {args.output}")
+    return 0
+
+
+register_report("priors", ReportKind(
+    help="the depth prior's error against sensor depth after a per-image scale and shift: median, p90, smooth share",
+    add_arguments=_priors_args, run=run_priors))
