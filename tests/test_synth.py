@@ -495,3 +495,30 @@ def test_bad_arguments(tmp_path, capsys):
     rc = cli.main(["synth", "-o", str(tmp_path / "x"), "--preset", "tiny", "--num-views", "0"])
     assert rc == 2 and "num_views" in capsys.readouterr().err
     assert not (tmp_path / "x").exists()
+
+
+def test_prior_error_override_changes_only_the_priors(ds, tmp_path, capsys):
+    target = tmp_path / "biased"
+    assert cli.main(["synth", "--output", str(target), "--preset", "tiny", "--seed", "0",
+                     "--prior-error", "depth_distortion_amplitude=0.2", "--prior-error", "distortion_grid_rows=2"]) == 0
+    meta = json.loads((target / "meta_data.json").read_text())
+    params = meta["casa_synth"]["error_model"]["parameters"]
+    assert params["depth_distortion_amplitude"] == 0.2 and params["distortion_grid_rows"] == 2
+    assert "times (1 + 0.2 f(u,v))" in meta["casa_synth"]["error_model"]["description"]
+    base = json.loads((ds / "meta_data.json").read_text())
+    assert params["thin_remove_probability"] == base["casa_synth"]["error_model"]["parameters"]["thin_remove_probability"]
+    frame = base["frames"][0]
+    for key in ("rgb_path", "sensor_depth_path"):  # the scene, the cameras and the images are the preset's
+        assert (target / frame[key]).read_bytes() == (ds / frame[key]).read_bytes()
+    assert not np.array_equal(np.load(target / frame["mono_depth_path"]), np.load(ds / frame["mono_depth_path"]))
+
+
+@pytest.mark.parametrize("item, message", [("no_such_parameter=1", "unknown prior-error parameter 'no_such_parameter'"),
+                                           ("depth_distortion_amplitude", "expected NAME=VALUE"),
+                                           ("depth_distortion_amplitude=big", "expected NAME=VALUE"),
+                                           ("depth_distortion_amplitude=-0.1", "must be a finite number >= 0")])
+def test_prior_error_refuses_bad_overrides(tmp_path, capsys, item, message):
+    target = tmp_path / "bad"
+    assert cli.main(["synth", "--output", str(target), "--preset", "tiny", "--prior-error", item]) == 2
+    assert message in capsys.readouterr().err
+    assert not target.exists()

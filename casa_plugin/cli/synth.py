@@ -69,6 +69,10 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
                         "(default: %(default)s)")
     p.add_argument("--kappa-quality", choices=list(KAPPA_QUALITIES), default=KAPPA_QUALITIES[0],
                    help="noise level of the visible kappa model (default: %(default)s)")
+    p.add_argument("--prior-error", action="append", default=[], metavar="NAME=VALUE",
+                   help="replace one parameter of the preset's prior error model (repeatable), e.g. "
+                        "depth_distortion_amplitude=0.1 for a stronger smooth global bias; the names and "
+                        "values are recorded in meta_data.json casa_synth.error_model.parameters")
     p.add_argument("--force", action="store_true",
                    help="replace DIR if it already holds a dataset (a folder with meta_data.json)")
     p.set_defaults(func=run)
@@ -79,10 +83,19 @@ def run(args: argparse.Namespace) -> int:
     from casa_plugin.cli import CasaError
     from casa_plugin.synth import DatasetExistsError, SynthConfigError, generate_dataset
 
+    prior_error = {}
+    for item in args.prior_error:
+        name, sep, value = item.partition("=")
+        try:
+            prior_error[name.strip()] = float(value)
+        except ValueError:
+            sep = ""
+        if not sep:
+            raise CasaError(f"--prior-error {item!r}: expected NAME=VALUE with a number, e.g. depth_distortion_amplitude=0.1")
     try:
         generate_dataset(args.output, preset=args.preset, seed=args.seed, width=args.width, height=args.height,
                          num_views=args.num_views, force=args.force, kappa_model=args.kappa_model,
-                         kappa_quality=args.kappa_quality)
+                         kappa_quality=args.kappa_quality, prior_error=prior_error)
     except (DatasetExistsError, SynthConfigError) as err:
         raise CasaError(str(err)) from None
     except OSError as err:

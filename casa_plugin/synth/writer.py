@@ -176,7 +176,8 @@ def _resolve_size(preset: str, width: Optional[int], height: Optional[int], num_
 def generate_dataset(output: Path, preset: str = "room", seed: int = 0, width: Optional[int] = None,
                      height: Optional[int] = None, num_views: Optional[int] = None, force: bool = False,
                      verbose: bool = True, kappa_model: str = kappa_sim.KAPPA_MODELS[0],
-                     kappa_quality: str = kappa_sim.KAPPA_QUALITIES[0]) -> Path:
+                     kappa_quality: str = kappa_sim.KAPPA_QUALITIES[0],
+                     prior_error: Optional[Dict[str, float]] = None) -> Path:
     """Generate a synthetic indoor dataset in ``output`` and return its path.
 
     Args:
@@ -191,6 +192,9 @@ def generate_dataset(output: Path, preset: str = "room", seed: int = 0, width: O
         kappa_model, kappa_quality: the simulated AngMF kappa (:mod:`casa_plugin.synth.kappa`): ``visible``
             (from what the image shows; quality ``published`` or ``strong``) or ``oracle`` (from the prior's
             realised error, the model of datasets written before ``visible``).
+        prior_error: error-model parameters that replace the preset's (names of
+            :data:`casa_plugin.synth.priors.ERROR_MODEL_PARAMS`, e.g. ``{"depth_distortion_amplitude": 0.1}``);
+            ``meta_data.json`` records the parameters used.
     Raises:
         SynthConfigError: bad preset/sizes/seed. DatasetExistsError: output not replaceable.
     """
@@ -206,6 +210,7 @@ def generate_dataset(output: Path, preset: str = "room", seed: int = 0, width: O
     except ValueError as err:
         raise SynthConfigError(str(err)) from None
     width, height, num_views = _resolve_size(preset, width, height, num_views)
+    prior_error = _check_prior_error(prior_error)
     output = Path(output).expanduser().absolute()
     _check_output(output, force)
     output.parent.mkdir(parents=True, exist_ok=True)
@@ -217,7 +222,7 @@ def generate_dataset(output: Path, preset: str = "room", seed: int = 0, width: O
         shutil.rmtree(tmp)
     tmp.mkdir()
     try:
-        meta = _generate_into(tmp, preset, seed, width, height, num_views, log, kappa_model, kappa_quality)
+        meta = _generate_into(tmp, preset, seed, width, height, num_views, log, kappa_model, kappa_quality, prior_error)
         commit_output(tmp, output)
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)
@@ -242,7 +247,20 @@ class _Scene:
     error_model: Dict[str, float]
 
 
-def _build_scene(preset: str, seed: int) -> _Scene:
+def _check_prior_error(prior_error: Optional[Dict[str, float]]) -> Dict[str, float]:
+    """Overrides of the preset's error model: known names, finite non-negative numbers (SynthConfigError otherwise)."""
+    out = {}
+    for name, value in (prior_error or {}).items():
+        if name not in priors_mod.ERROR_MODEL_PARAMS:
+            raise SynthConfigError(f"unknown prior-error parameter {name!r}; known: "
+                                   f"{', '.join(sorted(priors_mod.ERROR_MODEL_PARAMS))}")
+        if isinstance(value, bool) or not isinstance(value, (int, float)) or not np.isfinite(value) or value < 0:
+            raise SynthConfigError(f"prior-error parameter {name} = {value!r}: must be a finite number >= 0")
+        out[name] = float(value)
+    return out
+
+
+def _build_scene(preset: str, seed: int, prior_error: Optional[Dict[str, float]] = None) -> _Scene:
     spec = PRESET_TABLE[preset]
     key = [seed, *spec.stream]
     layout = spec.layout(np.random.default_rng([*key, STREAM_LAYOUT]))
@@ -253,7 +271,7 @@ def _build_scene(preset: str, seed: int) -> _Scene:
                   thin_ids=np.array([p.kind == "thin" for p in prims]), key=key,
                   centre=np.array([round12(x) for x in layout.room_centre]),
                   scale=round12(2.0 / (1.1 * float(np.max(layout.room_extent)))), camera_path=spec.camera_path,
-                  error_model=priors_mod.error_model_params(spec.error_model))
+                  error_model=priors_mod.error_model_params({**spec.error_model, **(prior_error or {})}))
 
 
 def _cameras(scene: _Scene, num_views: int, width: int, height: int) -> Tuple[List[Camera], List[np.ndarray], float]:
@@ -343,9 +361,10 @@ def _write_gt_mesh(folder: Path, scene: _Scene):
 
 
 def _generate_into(folder: Path, preset: str, seed: int, width: int, height: int, num_views: int, log,
-                   kappa_model: str, kappa_quality: str) -> Dict:
-    log(f"preset={preset} seed={seed} {width}x{height} views={num_views} -> {folder.name}")
-    scene = _build_scene(preset, seed)
+                   kappa_model: str, kappa_quality: str, prior_error: Optional[Dict[str, float]] = None) -> Dict:
+    log(f"preset={preset} seed={seed} {width}x{height} views={num_views} -> {folder.name}"
+        + (f" prior error {prior_error}" if prior_error else ""))
+    scene = _build_scene(preset, seed, prior_error)
     layout, prims, thin_ids, centre, scale = scene.layout, scene.prims, scene.thin_ids, scene.centre, scene.scale
     log(f"[1/5] scene: {len(prims)} primitives ({int(thin_ids.sum())} thin), "
         f"room {' x '.join(f'{e:.2f}' for e in layout.room_extent)} m, scale {scale:.6f}")
