@@ -9,6 +9,7 @@ import numpy as np
 import pytest
 
 from casa_plugin.cli import main as casa_main
+from casa_plugin.core.scale_shift import affine_fit
 from casa_plugin.evaluation.prior_error import align_scale_shift, dataset_prior_depth_error, low_frequency, summarise
 
 
@@ -19,6 +20,17 @@ def test_align_scale_shift_hand_computed():
     s = summarise([e], degree=0)  # e has mean 0: a constant explains none of it
     assert s.median_m == pytest.approx(0.25) and s.pixels == 4 and s.low_frequency_share == pytest.approx(0.0, abs=1e-12)
     assert s.rms_m == pytest.approx(np.sqrt((0.04 + 0.01 + 0.16 + 0.09) / 4))
+
+
+def test_affine_fit_weighted_hand_computed():
+    # x = (0, 1, 2), y = (0, 1, 4): alpha = Sxy / Sxx = 4 / 2 = 2, beta = 5/3 - 2 * 1 = -1/3
+    x, y = np.array([0.0, 1.0, 2.0]), np.array([0.0, 1.0, 4.0])
+    assert affine_fit(x, y) == pytest.approx((2.0, -1.0 / 3.0))
+    # weight 0 drops the third point: the line through (0, 0) and (1, 1); a weight scales the point's residual
+    assert affine_fit(x, y, np.array([1.0, 1.0, 0.0])) == pytest.approx((1.0, 0.0), abs=1e-12)
+    # weights (1, 1, 2) count the third squared residual 4 times; the normal equations
+    # [17 9; 9 6] (alpha, beta) = (33, 17) give alpha = 45 / 21 = 15 / 7, beta = -8 / 21
+    assert affine_fit(x, y, np.array([1.0, 1.0, 2.0])) == pytest.approx((15.0 / 7.0, -8.0 / 21.0))
 
 
 def test_pixels_without_sensor_depth_take_no_part():

@@ -29,6 +29,8 @@ from typing import Dict, List, Optional
 
 import numpy as np
 
+from casa_plugin.core.scale_shift import affine_fit
+
 #: total degree of the per-image polynomial that is counted as a smooth, global error
 LOW_FREQUENCY_DEGREE = 3
 #: share of the pixels (largest |e|) left out of each refit of the scale and shift, and the number of refits
@@ -65,14 +67,13 @@ def align_scale_shift(prior: np.ndarray, sensor: np.ndarray, trim: float = TRIM,
     if x.size < 2 or np.ptp(x) == 0:
         raise ValueError(f"{int(valid.sum())} pixels with sensor depth and a prior of range {np.ptp(x) if x.size else 0:g}: "
                          "scale and shift cannot be fitted")
-    design = np.stack([x, np.ones_like(x)], axis=1)
     keep = np.ones(x.shape, dtype=bool)
     for step in range(1 + (iterations if trim > 0 else 0)):
         if step:
             keep = np.abs(e) <= np.quantile(np.abs(e), 1.0 - trim)
             if np.ptp(x[keep]) == 0:
                 break
-        (a, b), *_ = np.linalg.lstsq(design[keep], y[keep], rcond=None)
+        a, b = affine_fit(x[keep], y[keep])
         e = a * x + b - y
     residual = np.full(prior.shape, np.nan)
     residual[valid] = e

@@ -54,6 +54,8 @@ from typing import Dict, List, Optional, Sequence, Tuple
 
 import numpy as np
 
+from casa_plugin.core.scale_shift import affine_fit
+
 from . import kappa as kappa_sim
 from .cameras import Camera
 from .scene import Primitive
@@ -223,15 +225,6 @@ def edge_distance(depth: np.ndarray, normal: np.ndarray, rel_jump: float, normal
     if not np.any(edge):
         return np.full(depth.shape, np.inf)
     return cv2.distanceTransform((~edge).astype(np.uint8), cv2.DIST_L2, 5).astype(np.float64)
-
-
-def affine_fit(x: np.ndarray, y: np.ndarray, weight: Optional[np.ndarray] = None) -> Tuple[float, float]:
-    """Weighted least squares ``y ~ alpha x + beta`` over 1-D arrays:
-    ``min sum_k weight_k^2 (alpha x_k + beta - y_k)^2`` (weight None = 1)."""
-    w = np.ones_like(x) if weight is None else weight
-    a = np.stack([x * w, w], axis=1)
-    (alpha, beta), *_ = np.linalg.lstsq(a, y * w, rcond=None)
-    return float(alpha), float(beta)
 
 
 def robust_scale_shift(d_mono: np.ndarray, d_gt: np.ndarray, threshold: float, iterations: int = 5):
