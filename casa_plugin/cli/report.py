@@ -214,8 +214,8 @@ def run_priors(args: argparse.Namespace) -> int:
     """The depth prior's error against sensor depth after a per-image scale and shift, and how much of it is a
     smooth global bias (docstring of ``casa_plugin.evaluation.prior_error``)."""
     from casa_plugin.cli import CasaError
-    from casa_plugin.dataset.validate import META_NAME, DataFormatError, read_meta
-    from casa_plugin.evaluation.prior_error import LOW_FREQUENCY_DEGREE, dataset_prior_depth_error, wrong_prior_share
+    from casa_plugin.dataset.validate import META_NAME, DataFormatError
+    from casa_plugin.evaluation.prior_error import LOW_FREQUENCY_DEGREE, dataset_prior_depth_error
     from casa_plugin.fileio import atomic_write_json
 
     degree = LOW_FREQUENCY_DEGREE if args.low_frequency_degree is None else args.low_frequency_degree
@@ -223,9 +223,9 @@ def run_priors(args: argparse.Namespace) -> int:
         raise CasaError(f"--low-frequency-degree {degree}: must be in 0..8 (the default, 3, is a gently bent room)")
     try:
         summary = dataset_prior_depth_error(args.data, degree).as_dict()
-        wrong = wrong_prior_share(read_meta(args.data, check_files=False))
     except (DataFormatError, ValueError, FileNotFoundError) as err:
         raise CasaError(str(err)) from None
+    wrong = summary.pop("wrong_prior_share", None)
     summary["low_frequency_degree"] = degree
     if wrong is not None:
         summary["wrong_prior_share"] = wrong

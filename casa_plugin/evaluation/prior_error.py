@@ -23,6 +23,7 @@ trimming: a = 1.3, b = 0.8, e = (-0.2, 0.1, 0.4, -0.3), median |e| = 0.25 m.
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Dict, List, Optional
@@ -50,9 +51,14 @@ class PriorDepthError:
     low_frequency_rms_m: float
     local_rms_m: float
     low_frequency_share: float  # sum e_low^2 / sum e^2
+    wrong_prior_share: Optional[float] = None  # simulated wrong-prior pixels, recorded by casa synth (else None)
 
     def as_dict(self) -> Dict[str, float]:
-        return asdict(self)
+        """The numbers as a dict; ``wrong_prior_share`` only where the dataset records it."""
+        out = asdict(self)
+        if out["wrong_prior_share"] is None:
+            del out["wrong_prior_share"]
+        return out
 
 
 def align_scale_shift(prior: np.ndarray, sensor: np.ndarray, trim: float = TRIM,
@@ -140,7 +146,7 @@ def dataset_prior_depth_error(data_dir: Path, degree: int = LOW_FREQUENCY_DEGREE
                          "depth (sensor_depth_path): the prior's error is measured against sensor depth; "
                          "convert a capture with depth (casa convert nerfstudio reads frames[].depth_file_path) or use "
                          "a synthetic scene (casa synth)")
-    return summarise(residuals, degree)
+    return dataclasses.replace(summarise(residuals, degree), wrong_prior_share=wrong_prior_share(meta))
 
 
 def wrong_prior_share(meta: Dict) -> Optional[float]:
