@@ -112,3 +112,38 @@ def test_cli_refuses_a_dataset_without_sensor_depth(scene, capsys):
     (scene / "meta_data.json").write_text(json.dumps(meta))
     assert casa_main(["report", "priors", "--data", str(scene)]) == 2
     assert "no frame has both a depth prior" in capsys.readouterr().err
+
+
+def test_reference_mesh_stands_in_for_sensor_depth(scene, tmp_path):
+    # casa synth's sensor depth is the GT mesh's z-depth: rendered as the reference, it gives the same numbers,
+    # also once the dataset has no sensor depth at all (the case the option is for)
+    with_sensor = dataset_prior_depth_error(scene)
+    meta = json.loads((scene / "meta_data.json").read_text())
+    meta["has_sensor_depth"] = False
+    for frame in meta["frames"]:
+        frame.pop("sensor_depth_path", None)
+    (scene / "meta_data.json").write_text(json.dumps(meta))
+    out = tmp_path / "priors.json"
+    assert casa_main(["report", "priors", "--data", str(scene), "--reference-mesh", str(scene / "gt_mesh.ply"),
+                      "--output", str(out)]) == 0
+    from_mesh = json.loads(out.read_text())
+    assert from_mesh["reference"] == "mesh gt_mesh.ply" and from_mesh["images"] == with_sensor.images
+    assert from_mesh["pixels"] == pytest.approx(with_sensor.pixels, rel=0.01)
+    for key in ("median_m", "p90_m", "rms_m", "low_frequency_share"):
+        assert from_mesh[key] == pytest.approx(getattr(with_sensor, key), rel=0.02), key
+
+
+def test_reference_mesh_refusals(scene, tmp_path, capsys):
+    import trimesh
+
+    gt = trimesh.load(scene / "gt_mesh.ply", process=False)
+    far = tmp_path / "far.ply"  # a mesh in another frame: no view sees it
+    trimesh.Trimesh(gt.vertices + 1000.0, gt.faces, process=False).export(far)
+    assert casa_main(["report", "priors", "--data", str(scene), "--reference-mesh", str(far)]) == 2
+    assert "is it in the dataset's metric frame?" in capsys.readouterr().err
+    cloud = tmp_path / "cloud.ply"
+    trimesh.PointCloud(gt.vertices).export(cloud)
+    assert casa_main(["report", "priors", "--data", str(scene), "--reference-mesh", str(cloud)]) == 2
+    assert "has no faces" in capsys.readouterr().err
+    assert casa_main(["report", "priors", "--data", str(scene), "--reference-mesh", str(tmp_path / "none.ply")]) == 2
+    assert "does not exist" in capsys.readouterr().err

@@ -7,7 +7,7 @@ more entry (``register_report``), each with its own arguments::
     casa report annealing   --data DIR --output fig.png             # w_prior(tau) of Eq. saua
     casa report sharpness   --load-config RUN/config.yml            # the mesh coloured by s(x)
     casa report run         RUN_DIR [--reference METRICS.json]      # one HTML page of a run
-    casa report priors      --data DIR [--output PRIORS.json]       # the depth prior's error vs sensor depth
+    casa report priors      --data DIR [--output PRIORS.json] [--reference-mesh MESH.ply]  # the depth prior's error vs sensor depth or a mesh
 
 The figures themselves are drawn in the library (``casa_plugin.experiments.figures``,
 ``casa_plugin.ns.sharpness_report``, ``casa_plugin.experiments.run_page``, ``casa_plugin.evaluation.prior_error``);
@@ -208,6 +208,10 @@ def _priors_args(p: argparse.ArgumentParser) -> None:
                    help="also write the numbers as json (default: print only)")
     p.add_argument("--low-frequency-degree", type=int, default=None, metavar="N",
                    help="total degree of the per-image polynomial counted as a smooth, global error (default: 3)")
+    p.add_argument("--reference-mesh", type=Path, default=None, metavar="MESH.ply",
+                   help="measure the prior against this mesh's depth rendered into every view instead of sensor depth "
+                        "(a reconstruction in the dataset's metric frame, e.g. casa extract-mesh of a MonoSDF run; "
+                        "it was trained with the prior, so it tends to read the largest errors low)")
 
 
 def run_priors(args: argparse.Namespace) -> int:
@@ -222,14 +226,15 @@ def run_priors(args: argparse.Namespace) -> int:
     if not 0 <= degree <= 8:
         raise CasaError(f"--low-frequency-degree {degree}: must be in 0..8 (the default, 3, is a gently bent room)")
     try:
-        summary = dataset_prior_depth_error(args.data, degree).as_dict()
+        summary = dataset_prior_depth_error(args.data, degree, reference_mesh=args.reference_mesh).as_dict()
     except (DataFormatError, ValueError, FileNotFoundError) as err:
         raise CasaError(str(err)) from None
     wrong = summary.pop("wrong_prior_share", None)
     summary["low_frequency_degree"] = degree
+    summary["reference"] = "sensor depth" if args.reference_mesh is None else f"mesh {args.reference_mesh.name}"
     if wrong is not None:
         summary["wrong_prior_share"] = wrong
-    print(f"casa report: depth prior vs sensor depth, per-image scale and shift, {summary['images']} images, "
+    print(f"casa report: depth prior vs {summary['reference']}, per-image scale and shift, {summary['images']} images, "
           f"{summary['pixels']} pixels of {args.data / META_NAME}")
     print(f"casa report: |error| median {summary['median_m'] * 100:.2f} cm, p90 {summary['p90_m'] * 100:.2f} cm, "
           f"rms {summary['rms_m'] * 100:.2f} cm")

@@ -19,6 +19,12 @@ prior whose error is a smooth global bias (a tilted or bent room), near 0 for on
 sits at edges and thin parts. The per-scene study reads these numbers beside its results
 (docs/results, section 4). Example, one image with D_s = (1, 2, 3, 5) and D_p = (0, 1, 2, 3), no
 trimming: a = 1.3, b = 0.8, e = (-0.2, 0.1, 0.4, -0.3), median |e| = 0.25 m.
+
+Without a depth sensor, the reference can be a reconstruction instead: the z-depth of a mesh in the
+dataset's metric frame (``casa extract-mesh`` of a MonoSDF run) rendered into every view. That mesh
+was trained with the prior and is pulled toward it, so it tends to under-read the largest errors, and
+its own errors count too (on three simulated scenes it read the median within 0.5 cm and the p90
+0.5-2.4 cm low; docs/results, section 4).
 """
 
 from __future__ import annotations
@@ -119,10 +125,15 @@ def summarise(residuals: List[np.ndarray], degree: int = LOW_FREQUENCY_DEGREE) -
 
 
 def dataset_prior_depth_error(data_dir: Path, degree: int = LOW_FREQUENCY_DEGREE,
-                              allow_external_paths: bool = False) -> PriorDepthError:
-    """Aligned prior-depth error of a dataset against its sensor depth, in metres (the ``worldtogt`` scale).
+                              allow_external_paths: bool = False,
+                              reference_mesh: Optional[Path] = None) -> PriorDepthError:
+    """Aligned prior-depth error of a dataset, in metres (the ``worldtogt`` scale), against its sensor depth or,
+    with ``reference_mesh``, against the z-depth of that mesh rendered into every view.
 
-    Every frame with both a depth prior and a sensor depth counts; ValueError (naming the fix) when none has both."""
+    ``reference_mesh`` is a reconstruction in the dataset's metric frame (what ``casa extract-mesh`` writes), for
+    captures without a depth sensor. A mesh trained with the prior is pulled toward it, so it tends to under-read the
+    prior's largest errors (module docstring). Every frame with a depth prior and a reference depth counts;
+    ValueError (naming the fix) when none has both."""
     from casa_plugin.dataset.frames import dataset_frames
     from casa_plugin.dataset.validate import META_NAME, load_prior, read_meta
     from casa_plugin.evaluation.culling import load_depth, similarity_parts
@@ -130,22 +141,35 @@ def dataset_prior_depth_error(data_dir: Path, degree: int = LOW_FREQUENCY_DEGREE
     data_dir = Path(data_dir)
     meta = read_meta(data_dir, allow_external_paths=allow_external_paths)
     sigma, r0, t0 = similarity_parts(np.asarray(meta.get("worldtogt", np.eye(4)), dtype=np.float64))
+    mesh = None
+    if reference_mesh is not None:
+        from casa_plugin.evaluation.meshes import load_mesh
+        from casa_plugin.geometry.raster import render_depth
+
+        mesh = load_mesh(Path(reference_mesh), "reference")  # MeshFileError is a ValueError naming the file
+        if len(mesh[1]) == 0:
+            raise ValueError(f"reference mesh {reference_mesh} has no faces: its depth cannot be rendered")
     residuals = []
     for frame in dataset_frames(data_dir, meta):
-        if frame.mono_depth is None or frame.sensor_depth is None:
+        if frame.mono_depth is None or (mesh is None and frame.sensor_depth is None):
             continue
-        view = frame.view.in_frame(sigma, r0, t0)  # sensor depth in metres
+        view = frame.view.in_frame(sigma, r0, t0)  # metres: the sensor depth's and the GT mesh's frame
         prior = load_prior(frame.mono_depth, "mono_depth_path", (view.height, view.width),
                            f"frames[{frame.index}].mono_depth_path")
+        if mesh is None:
+            reference = load_depth(view)
+        else:
+            reference = render_depth(mesh[0], mesh[1], view.world_to_camera(), view.K, view.height, view.width)
         try:
-            residuals.append(align_scale_shift(prior, load_depth(view)))
+            residuals.append(align_scale_shift(prior, reference))
         except ValueError as err:
-            raise ValueError(f"{data_dir / META_NAME}: frames[{frame.index}]: {err}") from None
+            where = "" if mesh is None else f" (reference mesh {reference_mesh}: is it in the dataset's metric frame?)"
+            raise ValueError(f"{data_dir / META_NAME}: frames[{frame.index}]: {err}{where}") from None
     if not residuals:
         raise ValueError(f"{data_dir / META_NAME}: no frame has both a depth prior (mono_depth_path) and a sensor "
-                         "depth (sensor_depth_path): the prior's error is measured against sensor depth; "
-                         "convert a capture with depth (casa convert nerfstudio reads frames[].depth_file_path) or use "
-                         "a synthetic scene (casa synth)")
+                         "depth (sensor_depth_path): without a depth sensor, measure the prior against a "
+                         "reconstruction (--reference-mesh, e.g. the mesh of a MonoSDF run from casa extract-mesh); "
+                         "or convert a capture with depth (casa convert nerfstudio reads frames[].depth_file_path)")
     return dataclasses.replace(summarise(residuals, degree), wrong_prior_share=wrong_prior_share(meta))
 
 
