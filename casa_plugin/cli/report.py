@@ -7,7 +7,8 @@ more entry (``register_report``), each with its own arguments::
     casa report annealing   --data DIR --output fig.png             # w_prior(tau) of Eq. saua
     casa report sharpness   --load-config RUN/config.yml            # the mesh coloured by s(x)
     casa report run         RUN_DIR [--reference METRICS.json]      # one HTML page of a run
-    casa report priors      --data DIR [--output PRIORS.json] [--reference-mesh MESH.ply]  # the depth prior's error vs sensor depth or a mesh
+    casa report priors      --data DIR [--output PRIORS.json]       # the depth prior's error vs sensor depth
+    casa report priors      --data DIR --reference-mesh MESH.ply    # ... vs a reconstruction (no depth sensor)
 
 The figures themselves are drawn in the library (``casa_plugin.experiments.figures``,
 ``casa_plugin.ns.sharpness_report``, ``casa_plugin.experiments.run_page``, ``casa_plugin.evaluation.prior_error``);
