@@ -516,7 +516,12 @@ def test_prior_error_override_changes_only_the_priors(ds, tmp_path, capsys):
 @pytest.mark.parametrize("item, message", [("no_such_parameter=1", "unknown prior-error parameter 'no_such_parameter'"),
                                            ("depth_distortion_amplitude", "expected NAME=VALUE"),
                                            ("depth_distortion_amplitude=big", "expected NAME=VALUE"),
-                                           ("depth_distortion_amplitude=-0.1", "must be a finite number >= 0")])
+                                           ("depth_distortion_amplitude=-0.1", "must be a finite number >= 0"),
+                                           ("distortion_grid_rows=0", "must be a whole number >= 1"),
+                                           ("distortion_grid_cols=1.5", "must be a whole number >= 1"),
+                                           ("thin_remove_probability=2", "must be a share in [0, 1]"),
+                                           ("reference_width_px=0", "must be > 0"),
+                                           ("depth_alpha_min=0.9", "exceeds depth_alpha_max")])
 def test_prior_error_refuses_bad_overrides(tmp_path, capsys, item, message):
     target = tmp_path / "bad"
     assert cli.main(["synth", "--output", str(target), "--preset", "tiny", "--prior-error", item]) == 2

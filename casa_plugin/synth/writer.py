@@ -210,7 +210,7 @@ def generate_dataset(output: Path, preset: str = "room", seed: int = 0, width: O
     except ValueError as err:
         raise SynthConfigError(str(err)) from None
     width, height, num_views = _resolve_size(preset, width, height, num_views)
-    prior_error = _check_prior_error(prior_error)
+    prior_error = _check_prior_error(prior_error, PRESET_TABLE[preset].error_model)
     output = Path(output).expanduser().absolute()
     _check_output(output, force)
     output.parent.mkdir(parents=True, exist_ok=True)
@@ -247,8 +247,9 @@ class _Scene:
     error_model: Dict[str, float]
 
 
-def _check_prior_error(prior_error: Optional[Dict[str, float]]) -> Dict[str, float]:
-    """Overrides of the preset's error model: known names, finite non-negative numbers (SynthConfigError otherwise)."""
+def _check_prior_error(prior_error: Optional[Dict[str, float]], preset_model: Dict[str, float]) -> Dict[str, float]:
+    """Overrides of the preset's error model (``preset_model``): known names, finite non-negative numbers, whole grid
+    sizes, shares in [0, 1], each min <= its max (SynthConfigError otherwise)."""
     out = {}
     for name, value in (prior_error or {}).items():
         if name not in priors_mod.ERROR_MODEL_PARAMS:
@@ -256,8 +257,24 @@ def _check_prior_error(prior_error: Optional[Dict[str, float]]) -> Dict[str, flo
                                    f"{', '.join(sorted(priors_mod.ERROR_MODEL_PARAMS))}")
         if isinstance(value, bool) or not isinstance(value, (int, float)) or not np.isfinite(value) or value < 0:
             raise SynthConfigError(f"prior-error parameter {name} = {value!r}: must be a finite number >= 0")
+        if name in _WHOLE_PARAMS and (value < 1 or value != int(value)):
+            raise SynthConfigError(f"prior-error parameter {name} = {value!r}: must be a whole number >= 1")
+        if name in _SHARE_PARAMS and value > 1:
+            raise SynthConfigError(f"prior-error parameter {name} = {value!r}: must be a share in [0, 1]")
+        if name == "reference_width_px" and value == 0:
+            raise SynthConfigError("prior-error parameter reference_width_px = 0: must be > 0")
         out[name] = float(value)
+    merged = {**priors_mod.ERROR_MODEL_PARAMS, **preset_model, **out}
+    for low, high in (("thin_remove_fraction_min", "thin_remove_fraction_max"), ("depth_alpha_min", "depth_alpha_max"),
+                      ("depth_beta_min", "depth_beta_max")):
+        if (low in out or high in out) and merged[low] > merged[high]:
+            raise SynthConfigError(f"prior-error parameters: {low} = {merged[low]:g} exceeds {high} = {merged[high]:g}")
     return out
+
+
+#: error-model parameters that count (grid cells) or are shares of a length or a probability
+_WHOLE_PARAMS = ("distortion_grid_rows", "distortion_grid_cols")
+_SHARE_PARAMS = ("thin_remove_probability", "thin_remove_fraction_min", "thin_remove_fraction_max")
 
 
 def _build_scene(preset: str, seed: int, prior_error: Optional[Dict[str, float]] = None) -> _Scene:
