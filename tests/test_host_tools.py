@@ -100,17 +100,15 @@ def test_tensorboard_gets_tau_and_histograms(trained):
 @pytest.mark.slow
 def test_ns_export_pointcloud_with_its_defaults(trained, tmp_path):
     """nerfstudio's own exporter on a casa-sdf run: its default normal output ('normals') exists and is in [0, 1]."""
-    # every ns-export exporter imports open3d, whose wheel links system libraries (libusb-1.0); on a machine without
-    # them ns-export cannot start at all, which is the machine's set-up, not this project's: skip, naming the fix
-    probe = subprocess.run([sys.executable, "-c", "import open3d"], capture_output=True, text=True, timeout=300)
-    missing = re.search(r"(\S+\.so[.\d]*): cannot open shared object file", probe.stderr)
-    if probe.returncode != 0 and missing:
-        fix = "apt-get install libusb-1.0-0" if "libusb" in missing.group(1) else "install the package that provides it"
-        pytest.skip(f"ns-export imports open3d, which needs the system library {missing.group(1)}: {fix}")
-    assert probe.returncode == 0, probe.stderr[-3000:]
     ns_export = Path(sys.executable).parent / "ns-export"
     result = subprocess.run([str(ns_export), "pointcloud", "--load-config", str(trained), "--output-dir", str(tmp_path),
                              "--num-points", "2000", "--num-rays-per-batch", "512"],
                             capture_output=True, text=True, timeout=600)
+    # every exporter imports open3d, whose wheel links system libraries (libusb-1.0); on a machine without them
+    # ns-export cannot start at all, which is the machine's set-up, not this project's: skip, naming the fix
+    missing = re.search(r"(\S+\.so[.\d]*): cannot open shared object file", result.stderr)
+    if result.returncode != 0 and missing:
+        fix = "apt-get install libusb-1.0-0" if "libusb" in missing.group(1) else "install the package that provides it"
+        pytest.skip(f"ns-export imports open3d, which needs the system library {missing.group(1)}: {fix}")
     assert result.returncode == 0, (result.stdout + result.stderr)[-3000:]
     assert (tmp_path / "point_cloud.ply").stat().st_size > 1000
