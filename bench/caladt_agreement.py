@@ -34,7 +34,7 @@ def main() -> int:
 
     from nerfstudio.field_components.field_heads import FieldHeadNames
 
-    from casa_plugin.ns.checkpoint import load_run
+    from casa_plugin.ns.run_reader import load_run
 
     run = load_run(args.load_config, device="cpu")
     model, field = run.pipeline.model, run.pipeline.model.field

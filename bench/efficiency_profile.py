@@ -54,7 +54,7 @@ def fscore_curve(row: dict, data: Path, steps: int, every: int, device: str, res
     from casa_plugin.ns.extraction import extract_run_mesh
     from casa_plugin.evaluation.culling import load_views
     from casa_plugin.evaluation.protocols import cull_mesh, scannet_protocol
-    from casa_plugin.ns.checkpoint import LoadedRun
+    from casa_plugin.ns.run_reader import LoadedRun
 
     h = variant_harness(row, data, device, extra=budget_flags(steps))
     views, _ = load_views(data)

@@ -42,7 +42,7 @@ def run_one(data: Path, steps: int, seed: int) -> dict:
 
     import casa_plugin
     from casa_plugin.core.metrics import precision_recall_fscore, sample_surface
-    from casa_plugin.ns.checkpoint import LoadedRun
+    from casa_plugin.ns.run_reader import LoadedRun
     from casa_plugin.ns.harness import Harness
 
     stages = _module("casa_plugin.experiments.stages", "casa_plugin.cli.train")

@@ -41,7 +41,7 @@ def main() -> int:
     from casa_plugin.core.caladt import BAND_M, DELTA_REL, curvature_proxy
     from casa_plugin.core.detection import roc_auc
     from casa_plugin.geometry.coordinate_frames import apply_transform
-    from casa_plugin.ns.checkpoint import load_run
+    from casa_plugin.ns.run_reader import load_run
 
     run = load_run(args.load_config, device="cpu")
     field = run.pipeline.model.field

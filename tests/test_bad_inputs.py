@@ -176,6 +176,33 @@ def _worldtogt(value):
     return lambda d: edit_meta(d, lambda m: m.update(worldtogt=value))
 
 
+def _far_camera(m):
+    m[0, 3] = 1e12
+    return m
+
+
+def _zero_length_normals(data: Path) -> None:
+    path = frame_file(data, 3, "mono_normal_path")
+    np.save(path, np.full_like(np.load(path), 0.5))  # (n + 1) / 2 of n = 0
+
+
+def _sensor_depth(fill: float, frames=(0,)):
+    def change(data: Path):
+        for i in frames:
+            path = frame_file(data, i, "sensor_depth_path")
+            np.save(path, np.full_like(np.load(path), fill))
+    return change
+
+
+def _all_sensor_depth(fill: float):
+    def change(data: Path):
+        import json
+
+        n = len(json.loads((data / "meta_data.json").read_text())["frames"])
+        _sensor_depth(fill, range(n))(data)
+    return change
+
+
 @dataclass
 class Case:
     id: str
@@ -195,6 +222,10 @@ DATASET_CASES = [
     Case("nan-intrinsics", _set_k(7, lambda k: k.__setitem__((1, 1), np.nan)), 2, ["frames[7].intrinsics", "NaN"]),
     Case("principal-point-outside", _set_k(0, lambda k: k.__setitem__((0, 2), 640.0)), 2,
          ["frames[0].intrinsics", "principal point", "outside the 64x48 image"]),
+    Case("skewed-intrinsics", _set_k(0, lambda k: k.__setitem__((0, 1), 30.0)), 2,
+         ["frames[0].intrinsics", "K[0][1] (skew) = 30", "no skew"]),
+    Case("camera-1e12-away", set_c2w(2, _far_camera), 2,
+         ["frames[2].camtoworld", "from the scene box's centre", "half-diagonal", "casa convert"]),
     Case("half-size-image", _half_size_image, 2, ["frames[4].rgb_path", "000004_rgb.png is 32x24", "64x48"]),
     Case("image-side-over-16k", lambda d: edit_meta(d, lambda m: m.update(height=20000)), 2,
          ["'height' = 20000", "16384"]),
@@ -225,6 +256,12 @@ DATASET_CASES = [
     Case("int-depth-npy", _int_depth, 2, ["frames[2].mono_depth_path", "dtype int32", "float"]),
     Case("normals-in-minus-one-one", _normals_in_minus_one_one, 2,
          ["frames[5].mono_normal_path", "[-1, 1]", "(array + 1) / 2"], readers=["train"]),
+    Case("zero-length-normals", _zero_length_normals, 2,
+         ["frames[3].mono_normal_path", "shorter than 0.5", "zero vector"], readers=["train"]),
+    Case("negative-sensor-depth", _sensor_depth(-1.0), 2,
+         ["frames[0].sensor_depth_path", "negative value", "0 = no reading"], readers=["train"]),
+    Case("sensor-depth-without-a-valid-pixel", _all_sensor_depth(0.0), 2,
+         ["sensor depth of all", "no valid pixel", "frustums alone"], readers=["train"]),
     Case("png-sensor-depth", _png_sensor_depth, 2,
          ["frames[0].sensor_depth_path", "unsupported", "convert", "000000_sensor_depth.npy"]),
     # paths
@@ -377,3 +414,16 @@ def test_external_paths_opt_in_is_recorded(scene, tmp_path, capsys):
 
     outputs = CasaDataParserConfig(data=scene, allow_external_paths=True).setup().get_dataparser_outputs("train")
     assert outputs.image_filenames[1] == elsewhere and outputs.metadata["external_paths"]
+
+
+@pytest.mark.parametrize("fill,words", [(-1.0, ["sensor depth has", "negative value", "0 = no reading"]),
+                                        (0.0, ["no valid pixel", "would be frustum culling", "--cull frustum"])],
+                         ids=["negative", "no-valid-pixel"])
+def test_frustum_depth_culling_refuses_sensor_depth_it_cannot_use(fill, words, scene, tmp_path, capsys):
+    """Sensor depth that is all negative or all 0 would silently make frustum-depth culling plain frustum culling."""
+    _all_sensor_depth(fill)(scene)
+    code, _, err = run_casa(["eval", "--mesh", scene / "gt_mesh.ply", "--gt", scene / "gt_mesh.ply", "--data", scene,
+                             "--protocol", "scannet", "--cull", "frustum-depth", "--output", tmp_path / "eval.json"],
+                            capsys)
+    assert_one_clear_line(code, err, 2, words)
+    assert not (tmp_path / "eval.json").exists()

@@ -211,9 +211,19 @@ def test_resume_skips_an_unreadable_newer_checkpoint(trained_run, tiny_dataset, 
 
 
 @pytest.mark.slow
-def test_non_finite_loss_stops_training_and_writes_no_checkpoint(tiny_dataset, tmp_path, capsys):
-    code, out, err = run_casa(train_argv(tiny_dataset, tmp_path / "out", "--max-num-iterations", "3",
-                                         "--pipeline.model.eikonal-loss-mult", "nan"), capsys)
+def test_non_finite_loss_stops_training_and_writes_no_checkpoint(tiny_dataset, tmp_path, capsys, monkeypatch):
+    """A loss that turns NaN (a NaN weight is refused as a setting, so the loss itself is made NaN here)."""
+    from casa_plugin.ns.model import CasaMonoSDFModel
+
+    original = CasaMonoSDFModel.get_loss_dict
+
+    def nan_eikonal(self, *args, **kwargs):
+        losses = original(self, *args, **kwargs)
+        losses["eikonal_loss"] = losses["eikonal_loss"] * float("nan")
+        return losses
+
+    monkeypatch.setattr(CasaMonoSDFModel, "get_loss_dict", nan_eikonal)
+    code, out, err = run_casa(train_argv(tiny_dataset, tmp_path / "out", "--max-num-iterations", "3"), capsys)
     assert_one_clear_line(code, err, 3, ["training stopped", "non-finite loss at step 0", "eikonal_loss"])
     assert not list((tmp_path / "out").rglob("*.ckpt"))
 
@@ -221,7 +231,7 @@ def test_non_finite_loss_stops_training_and_writes_no_checkpoint(tiny_dataset, t
 @pytest.mark.parametrize("flags, words", [
     (["--pipeline.model.caladt.lattice-fill-every", "0"], ["lattice-fill-every", ">= 1", "got 0"]),
     (["--pipeline.model.caladt.lattice-refresh", "0"], ["lattice-refresh", ">= 1"]),
-    (["--pipeline.model.caladt.tau-0", "0.7"], ["tau-0 must be below tau-1", "0.7"]),
+    (["--pipeline.model.caladt.tau-0", "0.7"], ["caladt.tau-0 must be below --pipeline.model.caladt.tau-1", "0.7"]),
 ])
 def test_bad_caladt_settings_are_one_line_before_training(flags, words, tiny_dataset, tmp_path, capsys):
     code, _, err = run_casa(train_argv(tiny_dataset, tmp_path / "out", "--max-num-iterations", "2", *flags,

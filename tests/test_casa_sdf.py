@@ -263,7 +263,7 @@ def test_angmf_signal_renders_eval_images_after_the_gate_opens(tiny_with_caches,
     assert sorted(p.name for p in (config.get_base_dir() / "nerfstudio_models").glob("*.ckpt"))
 
     # the camera render of an eval image uses the image's U_sem (not the xi = 0 fallback)
-    from casa_plugin.ns.checkpoint import load_run
+    from casa_plugin.ns.run_reader import load_run
 
     run = load_run(config_path, device="cpu")
     model = run.pipeline.model

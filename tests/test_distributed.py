@@ -223,7 +223,7 @@ def test_two_rank_gloo_run_succeeds_and_rank0_writes_the_checkpoint(ddp_run):
     assert params, sorted(state["pipeline"])[:5]  # the DDP-wrapped model's state
     # the checkpoint holds the parameters both ranks ended with
     config_path = ckpt_dir.parent / "config.yml"
-    from casa_plugin.ns.checkpoint import load_run
+    from casa_plugin.ns.run_reader import load_run
 
     run = load_run(config_path, device="cpu")
     assert run.step == STEPS - 1 and run.finished

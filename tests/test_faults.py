@@ -97,7 +97,7 @@ def test_the_safe_loader_builds_what_nerfstudio_builds(trained_run):
     """The safe reader constructs the same config as nerfstudio's unrestricted yaml.Loader."""
     import yaml
 
-    from casa_plugin.ns.checkpoint import read_config
+    from casa_plugin.ns.run_reader import read_config
 
     ours = read_config(trained_run)
     theirs = yaml.load(trained_run.read_text(), Loader=yaml.Loader)
@@ -128,7 +128,7 @@ def test_checkpoints_are_loaded_weights_only_even_when_torch_is_told_otherwise(t
     torch.save(state, models / "step-000000002.ckpt")
     monkeypatch.setenv("TORCH_FORCE_NO_WEIGHTS_ONLY_LOAD", "1")
     data = Path(trained_run.parent.parent.parent.parent)  # OUT/<experiment>: the experiment is tiny's name
-    from casa_plugin.ns.checkpoint import read_config
+    from casa_plugin.ns.run_reader import read_config
 
     data = Path(read_config(trained_run).pipeline.datamanager.data)
     for extra in (["--load-dir", models, "--load-step", "2"], ["--load-checkpoint", models / "step-000000002.ckpt"]):

@@ -40,7 +40,7 @@ def test_nerfstudios_eval_setup_loads_the_trained_model(trained):
     """The gate, tau and the rendered outputs through nerfstudio's eval_setup equal casa's own loader's."""
     from nerfstudio.utils.eval_utils import eval_setup
 
-    from casa_plugin.ns.checkpoint import load_run
+    from casa_plugin.ns.run_reader import load_run
 
     _, host, _, step = eval_setup(trained, test_mode="test")
     ours = load_run(trained, device="cpu")

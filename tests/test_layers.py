@@ -11,8 +11,10 @@
     core           pure tensor math
     fileio         atomic writes and hashes (standard library and numpy only)
     exit_codes     the exit-status table (standard library only)
+    run_folder     a training's run folder: its names, holds-a-run, replacing one (standard library only)
 
-Every import is checked, also those inside functions. ``ALLOWED_EXCEPTIONS`` lists the imports
+Every import is checked, also those inside functions, and no two modules import each other, directly or
+through others (a circle a function-local import hides is a circle too). ``ALLOWED_EXCEPTIONS`` lists the imports
 that still break the rule, each by (importing module, imported module): it may only shrink.
 The benchmarks (``bench/``) use the package's API and never the command line's modules.
 """
@@ -21,15 +23,16 @@ from __future__ import annotations
 
 import ast
 from pathlib import Path
-from typing import Dict, Iterator, Optional, Set, Tuple
+from typing import Dict, Iterator, List, Optional, Set, Tuple
 
 ROOT = Path(__file__).resolve().parents[1]
 PACKAGE = "casa_plugin"
 
-_BELOW_NS = {"core", "geometry", "dataset", "saua", "angmf", "fileio", "exit_codes"}
+_BELOW_NS = {"core", "geometry", "dataset", "saua", "angmf", "fileio", "exit_codes", "run_folder"}
 #: layer -> the layers its modules may import (its own included)
 MAY_IMPORT: Dict[str, Set[str]] = {
     "exit_codes": set(),
+    "run_folder": set(),
     "fileio": set(),
     "core": {"core"},
     "geometry": {"core", "geometry"},
@@ -41,14 +44,15 @@ MAY_IMPORT: Dict[str, Set[str]] = {
     "evaluation": {"core", "geometry", "dataset", "fileio", "evaluation"},
     "ns": _BELOW_NS | {"ns"},
     "experiments": _BELOW_NS | {"ns", "evaluation", "synth", "omnidata", "experiments"},
-    "cli": {"fileio", "exit_codes", "core", "geometry", "dataset", "angmf", "omnidata", "synth", "saua",
+    "cli": {"fileio", "exit_codes", "run_folder", "core", "geometry", "dataset", "angmf", "omnidata", "synth", "saua",
             "evaluation", "ns", "experiments", "cli", "package"},
     "package": set(),
-    "bench": {"fileio", "exit_codes", "core", "geometry", "dataset", "angmf", "omnidata", "synth", "saua",
+    "bench": {"fileio", "exit_codes", "run_folder", "core", "geometry", "dataset", "angmf", "omnidata", "synth", "saua",
               "evaluation", "ns", "experiments", "package"},
 }
 #: modules outside a layer folder -> their layer
-TOP_LEVEL = {"casa_plugin": "package", "casa_plugin.fileio": "fileio", "casa_plugin.exit_codes": "exit_codes"}
+TOP_LEVEL = {"casa_plugin": "package", "casa_plugin.fileio": "fileio", "casa_plugin.exit_codes": "exit_codes",
+             "casa_plugin.run_folder": "run_folder"}
 
 #: (importer, imported) pairs that still break the rule; remove a line when its import is fixed
 ALLOWED_EXCEPTIONS: Set[Tuple[str, str]] = set()
@@ -128,6 +132,69 @@ def test_package_imports_go_downwards():
     assert not unexpected, "imports against the layer rule:\n" + "\n".join(unexpected)
     stale = sorted(ALLOWED_EXCEPTIONS - {(a, b) for a, b, _ in found})
     assert not stale, f"fixed, remove from ALLOWED_EXCEPTIONS: {stale}"
+
+
+def import_graph(files) -> Dict[str, Set[str]]:
+    """module -> the package's modules it imports (function-local imports included). An import of one of the
+    module's own parent packages is left out: Python has initialised those before the module runs."""
+    graph: Dict[str, Set[str]] = {}
+    for path in files:
+        module = module_name(path)
+        for target, _ in imports_of(path.read_text(), module, path.name == "__init__.py"):
+            imported = _package_module(target)
+            if imported is None or imported == module or module.startswith(imported + "."):
+                continue
+            graph.setdefault(module, set()).add(imported)
+    return graph
+
+
+def import_circles(graph: Dict[str, Set[str]]) -> List[List[str]]:
+    """The circles of an import graph: each strongly connected component of more than one module, sorted."""
+    order: Dict[str, int] = {}
+    low: Dict[str, int] = {}
+    stack: List[str] = []
+    on_stack: Set[str] = set()
+    circles: List[List[str]] = []
+
+    def visit(v: str) -> None:  # Tarjan's algorithm
+        order[v] = low[v] = len(order)
+        stack.append(v)
+        on_stack.add(v)
+        for w in sorted(graph.get(v, ())):
+            if w not in order:
+                visit(w)
+                low[v] = min(low[v], low[w])
+            elif w in on_stack:
+                low[v] = min(low[v], order[w])
+        if low[v] == order[v]:
+            component = []
+            while True:
+                w = stack.pop()
+                on_stack.discard(w)
+                component.append(w)
+                if w == v:
+                    break
+            if len(component) > 1:
+                circles.append(sorted(component))
+
+    for v in sorted(graph):
+        if v not in order:
+            visit(v)
+    return sorted(circles)
+
+
+def test_no_import_circles():
+    circles = import_circles(import_graph(sorted((ROOT / PACKAGE).rglob("*.py"))))
+    assert not circles, "modules that import each other (move the shared names down):\n" + "\n".join(
+        " <-> ".join(c) for c in circles)
+
+
+def test_the_circle_finder_sees_a_circle_through_a_function_local_import(tmp_path):
+    graph = {"casa_plugin.a": {"casa_plugin.b"}, "casa_plugin.b": {"casa_plugin.c"}, "casa_plugin.c": {"casa_plugin.a"},
+             "casa_plugin.d": {"casa_plugin.a"}}
+    assert import_circles(graph) == [["casa_plugin.a", "casa_plugin.b", "casa_plugin.c"]]
+    source = "def f():\n    from casa_plugin.core.probe_b import g\n"
+    assert ("casa_plugin.core.probe_b", 2) in set(imports_of(source, "casa_plugin.core.probe_a"))
 
 
 #: third-party packages only some layers may import: nerfstudio (the host) and matplotlib (figures)

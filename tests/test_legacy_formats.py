@@ -64,7 +64,7 @@ def test_legacy_cache_is_current_for_precompute(legacy):
 def test_legacy_run_loads_every_parameter(legacy):
     import torch
 
-    from casa_plugin.ns.checkpoint import load_run
+    from casa_plugin.ns.run_reader import load_run
 
     run = load_run(legacy / "run" / "config.yml", device="cpu")
     assert run.step == 1 and run.max_num_iterations == 2
@@ -86,7 +86,7 @@ def test_legacy_run_trains_a_step_with_the_legacy_cache(legacy):
     import torch
     import yaml
 
-    from casa_plugin.ns.checkpoint import load_run
+    from casa_plugin.ns.run_reader import load_run
 
     run = load_run(legacy / "run" / "config.yml", device="cpu")
     config = yaml.load((legacy / "run" / "config.yml").read_text(), Loader=yaml.Loader)

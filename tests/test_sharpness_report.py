@@ -12,8 +12,8 @@ import torch
 
 from casa_plugin.cli.train import build_config, trainer_argv
 
-RUN_FOLDER_MODULES = ("casa_plugin.cli.report", "casa_plugin.ns.sharpness_report", "casa_plugin.ns.checkpoint",
-                      "casa_plugin.ns.trainer", "casa_plugin.ns.resume")
+RUN_FOLDER_MODULES = ("casa_plugin.cli.report", "casa_plugin.ns.sharpness_report", "casa_plugin.ns.run_reader",
+                      "casa_plugin.ns.checkpoint", "casa_plugin.ns.trainer", "casa_plugin.ns.resume")
 
 
 @contextlib.contextmanager
@@ -51,13 +51,16 @@ def test_report_sharpness_of_a_trained_run(tiny_dataset, tmp_path):
     with run_folder_calls() as calls:
         assert casa_main(["report", "sharpness", "--load-config", str(config.get_base_dir() / "config.yml"),
                           "--resolution", "32", "--output", str(out)]) == 0
-    # one owner of the run folder: every call goes down, report -> sharpness_report -> checkpoint (the loader and
-    # the loaded run's frame); the checkpoint module calls nothing back, the trainer (it only writes) and the
-    # resume logic are never entered
+    # one owner of the run folder: every call goes down, report -> sharpness_report -> run_reader (the loader and
+    # the loaded run's frame) -> checkpoint (the checkpoint files); nothing calls back up, the trainer (it only
+    # writes) and the resume logic are never entered
     edges = {(caller, callee) for caller, callee, _ in calls}
     assert edges == {("casa_plugin.cli.report", "casa_plugin.ns.sharpness_report"),
-                     ("casa_plugin.ns.sharpness_report", "casa_plugin.ns.checkpoint")}, calls
-    assert {f for _, callee, f in calls if callee == "casa_plugin.ns.checkpoint"} == {"load_run", "field_to_gt"}
+                     ("casa_plugin.ns.sharpness_report", "casa_plugin.ns.run_reader"),
+                     ("casa_plugin.ns.run_reader", "casa_plugin.ns.checkpoint")}, calls
+    assert {f for _, callee, f in calls if callee == "casa_plugin.ns.run_reader"} == {"load_run", "field_to_gt"}
+    assert {f for _, callee, f in calls if callee == "casa_plugin.ns.checkpoint"} == {"newest_readable_checkpoint",
+                                                                                      "non_finite_tensors"}
     summary = json.loads(out.with_suffix(".json").read_text())
     assert out.is_file() and out.with_suffix(".ply").is_file()
     assert summary["step"] == 9 and summary["num_vertices"] > 0

@@ -59,7 +59,7 @@ def test_short_training_decreases_loss_and_meshes_near_gt(tiny_dataset, tmp_path
 
     from casa_plugin.ns.extraction import extract_run_mesh
     from casa_plugin.core.metrics import nearest_distances, sample_surface
-    from casa_plugin.ns.checkpoint import LoadedRun
+    from casa_plugin.ns.run_reader import LoadedRun
 
     run = LoadedRun(config=config, pipeline=harness.pipeline, step=199, checkpoint=tmp_path, max_num_iterations=200)
     mesh = extract_run_mesh(run, resolution=64, verbose=False)

@@ -9,8 +9,10 @@ import heavy libraries (torch, nerfstudio, trimesh) only inside ``run`` so that
 from __future__ import annotations
 
 import argparse
+import contextlib
 import importlib
 import sys
+from pathlib import Path
 from typing import List, Optional
 
 from casa_plugin import exit_codes
@@ -79,17 +81,64 @@ def die_with_parent() -> None:
         raise SystemExit(exit_codes.INTERRUPTED)
 
 
+#: the signal that interrupted the running command ("SIGTERM"), or empty for Ctrl-C (SIGINT's own KeyboardInterrupt)
+_interrupted_by: List[str] = []
+
+
+def interrupted_by() -> str:
+    """How the running command was interrupted, as its messages name it: ``SIGTERM`` or ``Ctrl-C / SIGINT``."""
+    return _interrupted_by[-1] if _interrupted_by else "Ctrl-C / SIGINT"
+
+
+def _terminate_as_interrupt(signum, frame) -> None:
+    """SIGTERM (``kill``, a scheduler, a parent that stops its children) ends a command as Ctrl-C does."""
+    import signal
+
+    _interrupted_by.append(signal.Signals(signum).name)
+    raise KeyboardInterrupt
+
+
+@contextlib.contextmanager
+def sigterm_as_interrupt():
+    """For the duration of a command: SIGTERM raises KeyboardInterrupt in the main thread, as SIGINT does, so that
+    every command stops the same way (exit status 130, one line, context managers such as ``casa ablate``'s
+    output lock released); the previous handler is put back after. Nothing changes off the main thread (a command
+    run inside another one's worker) or where SIGTERM is ignored."""
+    import signal
+    import threading
+
+    if threading.current_thread() is not threading.main_thread() or signal.getsignal(signal.SIGTERM) == signal.SIG_IGN:
+        yield
+        return
+    del _interrupted_by[:]
+    previous = signal.signal(signal.SIGTERM, _terminate_as_interrupt)
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGTERM, signal.SIG_DFL if previous is None else previous)
+
+
+def _interrupt_line(args) -> str:
+    """The one line of an interrupted command: the signal, and what was kept."""
+    output = getattr(args, "output", None)
+    kept = "nothing partial was written (files are renamed into place only when complete)"
+    if isinstance(output, Path) and output.suffix and not output.is_dir():
+        kept = f"{output} was not written ({kept})"
+    return f"casa {args.command}: interrupted ({interrupted_by()}); {kept}; run the same command again to redo it"
+
+
 def main(argv: Optional[List[str]] = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
-    die_with_parent()
     try:
-        result = args.func(args)
+        with sigterm_as_interrupt():
+            die_with_parent()
+            result = args.func(args)
     except CasaError as err:
         print(f"casa {args.command}: error: {err}", file=sys.stderr)
         return err.exit_code
     except KeyboardInterrupt:
-        print(f"casa {args.command}: interrupted (Ctrl-C); nothing partial was written", file=sys.stderr)
+        print(_interrupt_line(args), file=sys.stderr)
         return exit_codes.INTERRUPTED
     return int(result or 0)
 

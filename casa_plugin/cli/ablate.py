@@ -126,11 +126,21 @@ def run(args) -> int:
         written = run_tables(names, args.data, args.output, args.recipe, args.max_num_iterations, seeds,
                              args.resolution, extra, rows=args.rows, curve_every=args.curve_every, wait=args.wait,
                              jobs=args.jobs, slurm=slurm, report_only=args.report_only)
-    except Interrupted as err:
-        print(f"casa ablate: interrupted: {err}; rerun the same command to resume it", file=sys.stderr)
+    except KeyboardInterrupt as err:  # Ctrl-C / SIGINT / SIGTERM to this runner, or a row whose child was interrupted
+        from casa_plugin.cli import interrupted_by
+        from casa_plugin.experiments.output_lock import LOCK_FILE
+
+        how = f" ({interrupted_by()})" if getattr(err, "signalled", True) else ""
+        what = str(err) if isinstance(err, Interrupted) and str(err) else "no row was running"
+        lock = args.output / LOCK_FILE
+        released = "" if args.report_only or lock.exists() else f"; the output lock {lock} is released"
+        again = "them" if len(getattr(err, "rows", ())) > 1 else "it"
+        print(f"casa ablate: interrupted{how}: {what}{released}; run the same casa ablate command again to resume "
+              f"{again} (a training continues from its newest checkpoint)", file=sys.stderr, flush=True)
         return exit_codes.INTERRUPTED
     except (RuntimeError, KeyError) as err:
         raise CasaError(str(err).strip("'\"")) from err
     for path in written:
         print(f"casa ablate: wrote {path} and {path.with_suffix('.png' if path.suffix == '.csv' else '.csv')}")
     return 0
+

@@ -71,12 +71,13 @@ def _timed(timings: Dict[str, float], key: str, start: float) -> None:
 
 def run(args) -> int:
     out = args.output
-    out.mkdir(parents=True, exist_ok=True)
     timings: Dict[str, float] = {}
     row = _demo_row(args.row)
-    data = _synthesise(out, args.preset, args.seed, timings)
+    data = out / f"data-{args.preset}-seed{args.seed}"
+    config, extra = _config(row, data, out, args.max_num_iterations)  # its settings checked before anything is written
+    out.mkdir(parents=True, exist_ok=True)
+    _synthesise(data, args.preset, args.seed, timings)
     _precompute(data, timings)
-    config, extra = _config(row, data, out, args.max_num_iterations)
     loaded = _train(config, row, data, args.fresh, timings)
     mesh_path = _mesh(loaded, out, args.resolution, timings)
     evaluation = _evaluate(mesh_path, data, out, f"{row['method']}: {args.row} (cpu recipe)", timings)
@@ -99,10 +100,9 @@ def _demo_row(name: str) -> Dict:
     return rows[name]
 
 
-def _synthesise(out: Path, preset: str, seed: int, timings: Dict[str, float]) -> Path:
+def _synthesise(data: Path, preset: str, seed: int, timings: Dict[str, float]) -> None:
     from casa_plugin.synth import generate_dataset
 
-    data = out / f"data-{preset}-seed{seed}"
     t0 = time.time()
     if (data / "meta_data.json").is_file():
         _stage(f"1/6 synthetic scene: reusing {data}")
@@ -110,7 +110,6 @@ def _synthesise(out: Path, preset: str, seed: int, timings: Dict[str, float]) ->
         _stage(f"1/6 synthesising '{preset}' (seed {seed}) -> {data}")
         generate_dataset(data, preset=preset, seed=seed)
     _timed(timings, "synth_s", t0)
-    return data
 
 
 def _precompute(data: Path, timings: Dict[str, float]) -> None:
@@ -139,7 +138,13 @@ def _config(row: Dict, data: Path, out: Path, iterations: Optional[int]):
         argv = trainer_argv(row["method"], "cpu", data, out / "runs", "demo", "run", extra)
         return build_config(row["method"], argv), extra
 
-    config, extra = build(row["flags"])
+    from casa_plugin.cli import CasaError
+    from casa_plugin.ns.settings import SettingsError
+
+    try:
+        config, extra = build(row["flags"])
+    except SettingsError as err:  # a setting out of its range: refused before anything is written
+        raise CasaError(str(err)) from None
     caladt = getattr(config.pipeline.model, "caladt", None)
     if (caladt is not None and caladt.lambda_h != 0.0 and caladt.signal == "curvature"
             and caladt.xi_points != DEMO_XI_POINTS):
@@ -151,7 +156,7 @@ def _train(config, row: Dict, data: Path, fresh: bool, timings: Dict[str, float]
     from casa_plugin.cli import CasaError
     from casa_plugin.experiments.config_diff import write_command_file
     from casa_plugin.experiments.stages import train
-    from casa_plugin.ns.checkpoint import load_run
+    from casa_plugin.ns.run_reader import load_run
     from casa_plugin.ns.method_configs import method_trainer_config
 
     _stage(f"3/6 training {row['method']} ({row['name']}) with the cpu recipe")
@@ -164,11 +169,18 @@ def _train(config, row: Dict, data: Path, fresh: bool, timings: Dict[str, float]
         except Exception:  # noqa: BLE001 - an unusable previous run is simply retrained
             finished = False
     # the run's reproducing command (every option that differs from the defaults), as casa train writes it
-    write_command_file(config, method_trainer_config(row["method"]), row["method"], data)
     if finished:
+        write_command_file(config, method_trainer_config(row["method"]), row["method"], data)
         print(f"reusing the finished run at {config_path} (pass --fresh to retrain)")
     else:
-        train(config)
+        from casa_plugin.experiments.stages import RunFolderTaken, own_run_folder
+
+        try:
+            with own_run_folder(config.get_base_dir(), overwrite=True, owner="casa demo"):  # the demo's own folder
+                write_command_file(config, method_trainer_config(row["method"]), row["method"], data)
+                train(config)
+        except RunFolderTaken as err:
+            raise CasaError(str(err)) from None
     _timed(timings, "train_s", t0)
     loaded = load_run(config_path, device="cpu")
     if not loaded.finished:

@@ -42,7 +42,8 @@ def add_parser(subparsers) -> None:
 def run(args) -> int:
     from casa_plugin.cli import CasaError
     from casa_plugin import exit_codes
-    from casa_plugin.ns.checkpoint import CheckpointError, load_run
+    from casa_plugin.ns.checkpoint import CheckpointError
+    from casa_plugin.ns.run_reader import load_run
     from casa_plugin.ns.extraction import extract_run_mesh
 
     from casa_plugin.cli.outputs import writable_file

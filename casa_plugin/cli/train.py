@@ -2,6 +2,7 @@
 
     casa train --recipe cpu --data DIR --output-dir OUT [-- any other ns-train flags]
     casa train --resume OUT/<experiment>/<method>/<timestamp>
+    casa train --recipe cpu --data DIR --output-dir OUT --overwrite   # replace the run OUT/... holds
 
 is exactly ``ns-train casa-monosdf <recipe flags> --data DIR --output-dir OUT ...`` run
 in-process (same config parsing, same trainer), with ``--vis tensorboard`` unless given.
@@ -13,7 +14,11 @@ readable checkpoint: tau and the learning rate follow the original schedule
 (``casa_plugin.ns.resume``). Plain ``ns-train ... --load-dir`` instead starts a new run that trains
 max-num-iterations MORE steps (tau clips at 1, the LR schedule runs past its end).
 
-The dataset is validated first (cameras, images, priors, pairs, paths): a bad one is refused with
+``casa train`` owns its run folder while it trains (a lock with its PID and host): a second training into
+the same folder is refused, and so is a new training into a folder that already holds a run, unless
+``--resume`` continues that run or ``--overwrite`` replaces it. A refusal changes nothing on disk.
+
+Every setting is checked when the config is built (:mod:`casa_plugin.ns.settings`), and the dataset is validated first (cameras, images, priors, pairs, paths): a bad one is refused with
 one line and exit status 2 before nerfstudio prints its config. A non-finite loss or gradient
 stops training with exit status 3 (``casa_plugin.ns.trainer``).
 """
@@ -38,6 +43,9 @@ def add_parser(subparsers) -> None:
     p.add_argument("--output-dir", type=Path, default=Path("outputs"), help="nerfstudio output dir (default: %(default)s)")
     p.add_argument("--experiment-name", default=None, help="experiment name (default: the data folder name)")
     p.add_argument("--timestamp", default="run", help="run folder name under OUT/<experiment>/<method>/ (default: %(default)s)")
+    p.add_argument("--overwrite", action="store_true",
+                   help="replace the run that the run folder already holds (its config, checkpoints and event files); "
+                        "without it a folder that holds a run is refused")
     p.add_argument("--allow-external-paths", action="store_true",
                    help="accept dataset files outside --data (absolute or '..' paths in meta_data.json; listed)")
     p.add_argument("ns_train_args", nargs=argparse.REMAINDER, help="after '--': extra ns-train flags, override the recipe")
@@ -45,14 +53,15 @@ def add_parser(subparsers) -> None:
 
 
 def validate_training_data(config) -> None:
-    """The settings' check (CALADT's) and the dataset check of
-    :func:`casa_plugin.experiments.stages.validate_training_data`, as a CasaError."""
+    """The settings' check (every casa config's ``problem()``: a config read from a run folder was built without
+    its ``__post_init__``) and the dataset check of :func:`casa_plugin.experiments.stages.validate_training_data`,
+    as a CasaError."""
     from casa_plugin.cli import CasaError
     from casa_plugin.dataset.validate import DataFormatError
     from casa_plugin.experiments import stages
+    from casa_plugin.ns.settings import config_problem
 
-    caladt = getattr(config.pipeline.model, "caladt", None)
-    problem = caladt.problem() if caladt is not None else None
+    problem = config_problem(config)
     if problem:
         raise CasaError(problem)
     try:
@@ -71,14 +80,18 @@ def run(args) -> int:
             print(f"{name}: {load_recipe(name).get('description', '')}")
             print("    " + " ".join(recipe_flags(name)))
         return 0
+    from casa_plugin.experiments.stages import RunFolderTaken, own_run_folder
+
     if args.resume is not None:
-        from casa_plugin.ns.checkpoint import CheckpointError, load_run_config
+        from casa_plugin.ns.checkpoint import CheckpointError
+        from casa_plugin.ns.run_reader import load_run_config
         from casa_plugin.ns.resume import resume_run
 
         try:
             validate_training_data(load_run_config(args.resume))
-            resume_run(args.resume)
-        except CheckpointError as err:
+            with own_run_folder(args.resume, resume=True):
+                resume_run(args.resume)
+        except (CheckpointError, RunFolderTaken) as err:
             raise CasaError(str(err)) from None
         print(f"casa train: config written to {args.resume / 'config.yml'}", flush=True)
         return 0
@@ -98,15 +111,24 @@ def run(args) -> int:
     argv = trainer_argv(args.method, args.recipe, args.data, args.output_dir, args.experiment_name,
                         args.timestamp, extra)
     print(f"casa train: ns-train {args.method} {' '.join(argv)}", flush=True)
-    config = build_config(args.method, argv)
+    from casa_plugin.ns.settings import SettingsError
+
+    try:
+        config = build_config(args.method, argv)
+    except SettingsError as err:  # a setting out of its range: refused before anything is written
+        raise CasaError(str(err)) from None
     # the whole dataset is checked here, before nerfstudio prints the config: a bad camera, image
     # or prior is one line (and exit status 2), not a traceback after the config dump
     validate_training_data(config)
     from casa_plugin.experiments.config_diff import write_command_file
     from casa_plugin.ns.method_configs import method_trainer_config
 
-    # every option that differs from this code's defaults: the command reproduces the run whatever the recipe
-    # files say later
-    write_command_file(config, method_trainer_config(args.method), args.method, args.data)
-    print(f"casa train: config written to {train(config)}", flush=True)
+    try:
+        with own_run_folder(config.get_base_dir(), overwrite=args.overwrite):
+            # every option that differs from this code's defaults: the command reproduces the run whatever the
+            # recipe files say later
+            write_command_file(config, method_trainer_config(args.method), args.method, args.data)
+            print(f"casa train: config written to {train(config)}", flush=True)
+    except RunFolderTaken as err:
+        raise CasaError(str(err)) from None
     return 0

@@ -39,21 +39,41 @@ def read_state_dict(checkpoint: Union[str, Path, Mapping], key: str, error: Type
 
 class UnsafeOrBroken(Exception):
     """Why ``torch.load(weights_only=True)`` refused a file, in one line: torch's own text is several lines and
-    advises ``weights_only=False``, which would run whatever the file holds."""
+    advises ``weights_only=False``, which would run whatever the file holds.
+
+    Two causes are told apart (``carries_code``): a pickle naming Python objects (a class, a function such as
+    ``os.system`` that ``__reduce__`` put there) that the weights-only reader refuses to build, i.e. a file
+    that carries code, which must not be loaded; and a file that is truncated, empty or not a checkpoint at
+    all (an interrupted write, a wrong file)."""
 
     def __init__(self, err: Exception) -> None:
         text = str(err)
+        first = (text.strip().splitlines() or [""])[0][:200]
+        found = None
         if "Weights only load failed" in text or "weights_only" in text:
             import re
 
             found = re.search(r"(?:Unsupported global:\s*GLOBAL|unsupported GLOBAL)\s+([\w.]+)", text)
-            what = found.group(1) if found else "non-tensor objects"
-            message = (f"refused by the weights-only reader: it holds Python objects ({what}) that only an "
-                       "unrestricted unpickler would build, which can run code; re-save its tensors with "
-                       "torch.save(state_dict, path)")
+        #: True when the file holds Python objects that only an unrestricted unpickler builds (it carries code)
+        self.carries_code = found is not None
+        if self.carries_code:
+            message = (f"refused by the weights-only reader: this file carries code (a pickle with objects the "
+                       f"weights-only reader refuses: {found.group(1)}; building them would run code): do not load "
+                       "it; delete it or retrain (a file from a trusted source can be re-saved as tensors only, "
+                       "torch.save(state_dict, path))")
+        elif "Weights only load failed" in text or "weights_only" in text:
+            after = text.split("WeightsUnpickler error:", 1)[-1] if "WeightsUnpickler error:" in text else ""
+            detail = next((line.strip() for line in after.splitlines() if line.strip()), "")
+            message = (f"the weights-only reader cannot parse it{f' ({detail[:200]})' if detail else ''}: the file "
+                       "is truncated or not a checkpoint written by torch.save (an interrupted write?)")
         else:
-            message = f"{type(err).__name__}: {(text.strip().splitlines() or [''])[0][:200]}"
+            message = f"{type(err).__name__}: {first or 'no data (an empty file)'}"
         super().__init__(message)
+
+
+class CarriesCode(ValueError):
+    """A checkpoint the weights-only reader refused because it carries code (:class:`UnsafeOrBroken`
+    ``carries_code``); the message says not to load it."""
 
 
 def format_keys(keys: List[str], limit: int = 20) -> str:
@@ -77,4 +97,4 @@ def layout_mismatches(expected: Mapping, state: Mapping, optional: Callable[[str
     return parts
 
 
-__all__ = ["format_keys", "layout_mismatches", "read_state_dict"]
+__all__ = ["CarriesCode", "UnsafeOrBroken", "format_keys", "layout_mismatches", "read_state_dict"]

@@ -12,6 +12,9 @@ What is read, and how (a declared choice for each case):
 * **EXIF orientation.** Pixels are read as stored. An image whose EXIF Orientation is not 1 (the
   camera wrote it rotated or mirrored and asks viewers to turn it) is refused: its intrinsics would be
   those of one layout and its pixels of another. Re-save it upright and rotate its intrinsics.
+* **Formats.** PNG, JPEG, TIFF, BMP, WebP, PPM/PGM and JPEG 2000 (what both Pillow's header reader and
+  OpenCV's decoder read). Any other format Pillow recognises (GIF, TGA, ICO, PCX, ...) is refused as not
+  supported, naming the formats that are and how to convert the file, not as a corrupt file.
 * **Integrity.** A truncated or corrupt file is refused when the dataset is validated (PNG chunk
   checksums, a JPEG's end marker) and again at decode time, with one line naming the file.
 
@@ -33,6 +36,10 @@ MODES = {"RGB": "RGB", "RGBA": "RGB (opaque alpha dropped)", "L": "grayscale x3"
          "P": "palette -> RGB", "PA": "palette -> RGB", "I;16": "16-bit grayscale x3", "I;16B": "16-bit grayscale x3",
          "I;16L": "16-bit grayscale x3", "I": "16-bit grayscale x3", "1": "binary x3"}
 
+
+#: Pillow's names of the file formats read here (OpenCV decodes them) -> how messages name them
+FORMATS = {"PNG": "PNG", "JPEG": "JPEG", "TIFF": "TIFF", "BMP": "BMP", "WEBP": "WebP", "PPM": "PPM/PGM",
+           "JPEG2000": "JPEG 2000"}
 
 #: modes with an alpha channel (read_image refuses transparent pixels)
 ALPHA_MODES = {"RGBA", "LA", "PA"}
@@ -67,6 +74,12 @@ def image_info(path: Path, where: str = "") -> ImageInfo:
         raise ImageError(f"{at}{path} does not exist") from None
     except Exception as err:  # noqa: BLE001 - any decoder failure is the user's file
         raise ImageError(f"{at}{path}: not a readable image ({type(err).__name__}: {err})") from None
+    if info.format not in FORMATS:
+        target = path.with_suffix(".png").name
+        raise ImageError(f"{at}{path}: {info.format} images are not supported (casa reads "
+                         f"{', '.join(FORMATS.values())}); convert it, e.g. `python -c \"from PIL import Image; "
+                         f"Image.open('{path.name}').convert('RGB').save('{target}')\"`, and point the path at "
+                         f"{target}")
     if orientation not in (1, None):
         raise ImageError(f"{at}{path}: EXIF Orientation is {orientation} (the pixels are stored rotated or mirrored); "
                          "casa reads pixels as stored, so the intrinsics would not match them: re-save the image "

@@ -1,7 +1,7 @@
 """The ``pairs`` entry of ``meta_data.json``: which source views each image has (SAUA's photometric uncertainty).
 
-Part of the dataset reader (:mod:`casa_plugin.dataset.validate`); refusals are one-line
-:class:`~casa_plugin.dataset.validate.DataFormatError`.
+Part of the dataset reader (:mod:`casa_plugin.dataset.validate` calls :func:`read_pairs`); refusals are one-line
+:class:`~casa_plugin.dataset.paths.DataFormatError`.
 """
 
 from __future__ import annotations
@@ -9,7 +9,7 @@ from __future__ import annotations
 from pathlib import Path
 from typing import Dict, List, Optional, Sequence
 
-from casa_plugin.dataset.validate import META_NAME, DataFormatError, dataset_path, require
+from casa_plugin.dataset.paths import META_NAME, DataFormatError, dataset_path, require
 
 
 def _frame_of_name(token: str, by_name: Dict[str, int], num: int, where: str) -> int:

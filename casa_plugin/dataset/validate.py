@@ -15,7 +15,8 @@ What :func:`read_meta` checks (nothing is loaded beyond file headers):
   ``worldtogt`` a finite 4x4 when present; unknown keys are listed once as ignored;
 * per frame: ``camtoworld`` 4x4 (3x4 accepted and completed), finite, its rotation orthonormal
   within :data:`ROTATION_TOLERANCE` with det +1; ``intrinsics`` 3x3/4x4, finite, fx, fy > 0 and
-  the principal point inside the image; the RGB file's size equals ``width`` x ``height``;
+  the principal point inside the image, no skew (training's cameras have none); every camera centre within
+  :data:`CAMERA_RANGE` half-diagonals of the scene box; the RGB file's size equals ``width`` x ``height``;
   prior files are ``.npy`` with a float dtype, the expected shape and a complete data block;
 * paths stay inside the dataset root (no absolute paths, no ``..`` escaping it, no symbolic link leading
   out of it) unless ``allow_external_paths``; the external ones are then recorded in ``meta["external_paths"]``;
@@ -23,7 +24,8 @@ What :func:`read_meta` checks (nothing is loaded beyond file headers):
   orientation, channels, integrity), each frame has its own, and every field of view is within 1-179 deg;
   ``worldtogt`` is a similarity transform; ``scene_box``'s numbers are finite.
 
-Values (NaN/Inf, normals stored in [-1, 1]) are checked when an array is loaded
+Values (NaN/Inf, normals stored in [-1, 1], normals of no length, negative sensor depth; a sensor depth
+with no valid pixel in any frame) are checked when an array is loaded
 (:func:`load_prior`), or for the whole dataset up front by :func:`validate_dataset`.
 
 numpy and Pillow only: no torch, no nerfstudio (``casa precompute`` and ``casa eval`` use it).
@@ -40,12 +42,20 @@ from typing import Dict, List, Optional, Sequence, Tuple
 
 import numpy as np
 
-META_NAME = "meta_data.json"
+from casa_plugin.dataset.pairs import read_pairs
+from casa_plugin.dataset.paths import META_NAME, DataFormatError, dataset_path, require
+
 #: largest accepted image side, pixels: bounds every per-image allocation (a 16k x 16k float32
 #: depth buffer is 1 GiB; a mistyped size would otherwise ask for tens of GB)
 MAX_IMAGE_SIDE = 16384
 #: max |R R^T - I| of a camtoworld rotation
 ROTATION_TOLERANCE = 1e-4
+#: max |K[0][1]| (and the other off-pinhole entries) relative to the focal length; |K[2][2] - 1| likewise
+INTRINSICS_TOLERANCE = 1e-6
+#: a camera centre farther than this many scene_box half-diagonals from the box's centre is not of this scene
+CAMERA_RANGE = 10.0
+#: a decoded normal (2 a - 1) shorter than this has no direction (a map of 0.5 stores the zero vector)
+MIN_NORMAL_LENGTH = 0.5
 #: below this, a normal map stored in [0, 1] is evidently in [-1, 1] instead
 NORMAL_MIN_STORED = -0.05
 CAMERA_MODELS = {"OPENCV": "OPENCV", "OPEN_CV": "OPENCV", "PINHOLE": "PINHOLE"}
@@ -74,48 +84,10 @@ PATH_KEYS = ("rgb_path",) + tuple(PRIOR_KEYS)
 _already_noted: set = set()
 
 
-class DataFormatError(ValueError):
-    """The dataset on disk does not match the sdfstudio layout; the message says where and how to fix."""
-
-
-def require(condition: bool, message: str) -> None:
-    """Raise a DataFormatError with ``message`` unless ``condition``."""
-    if not condition:
-        raise DataFormatError(message)
-
-
 def _note_once(message: str) -> None:
     if message not in _already_noted:
         _already_noted.add(message)
         print(f"casa-data: note: {message}", file=sys.stderr, flush=True)
-
-
-# ---------------------------------------------------------------------------- paths
-def dataset_path(data_dir: Path, value, where: str, allow_external: bool, external: Optional[List[str]] = None
-                 ) -> Path:
-    """The file a path entry of meta_data.json names, refusing one outside the dataset root.
-
-    A relative path that stays inside ``data_dir`` is fine. Symbolic links are resolved first: a path
-    whose real location (every link followed, the root's own included) is outside the root's real
-    location is outside, whatever its name says. An absolute path, one whose ``..`` leave the root, or
-    one that leads out through a link, is refused unless ``allow_external``; then it is appended to
-    ``external``.
-    """
-    require(isinstance(value, str) and value.strip() != "", f"{where}: expected a file name, got {value!r}")
-    rel = Path(value)
-    root = os.path.normpath(os.path.abspath(data_dir))
-    full = os.path.normpath(os.path.join(root, value))
-    inside = not rel.is_absolute() and (full == root or full.startswith(root + os.sep))
-    real_root, real = os.path.realpath(root), os.path.realpath(full)
-    through_link = inside and not (real == real_root or real.startswith(real_root + os.sep))
-    if not inside or through_link:
-        how = f"is a link to {real}, outside" if through_link else "points outside"
-        require(allow_external, f"{where} = {value!r} {how} the dataset root {root}: move the file into the dataset "
-                 "(a copy or a hard link, not a symbolic link) and use a relative path, or pass --allow-external-paths "
-                 "to accept it")
-        if external is not None:
-            external.append(f"{where} = {real if through_link else full}")
-    return Path(full)
 
 
 # ---------------------------------------------------------------------------- arrays
@@ -188,6 +160,16 @@ def load_prior(path: Path, key: str, shape: Tuple[int, ...], where: str = "") ->
         require(low >= NORMAL_MIN_STORED,
                  f"{at}{path}: {what} has values down to {low:.3f}: normals look stored in [-1, 1], but the "
                  "sdfstudio layout stores (n + 1) / 2 in [0, 1]; convert the file with (array + 1) / 2")
+        length = np.linalg.norm(2.0 * array.astype(np.float64) - 1.0, axis=0)
+        short = int(np.count_nonzero(length < MIN_NORMAL_LENGTH))
+        require(short == 0, f"{at}{path}: {what} has {short} pixel(s) whose normal (2 a - 1) is shorter than "
+                 f"{MIN_NORMAL_LENGTH:g} (shortest {float(length.min()):.3g}; a map of 0.5 stores the zero vector): "
+                 "they have no direction to supervise; regenerate the priors (casa priors) or drop "
+                 "mono_normal_path")
+    if key == "sensor_depth_path":
+        negative = int(np.count_nonzero(array < 0))
+        require(negative == 0, f"{at}{path}: {what} has {negative} negative value(s) (min {float(array.min()):.4g}): "
+                 "the layout stores depth >= 0 with 0 = no reading; set invalid pixels to 0")
     return array.astype(np.float32, copy=False)
 
 
@@ -227,6 +209,12 @@ def check_intrinsics(value, width: int, height: int, where: str) -> np.ndarray:
     k = _finite_matrix(value, ((3, 3), (4, 4)), "intrinsics", "3x3 or 4x4", where)[:3, :3]
     fx, fy, cx, cy = k[0, 0], k[1, 1], k[0, 2], k[1, 2]
     require(fx > 0 and fy > 0, f"{where}: intrinsics fx = {fx:g}, fy = {fy:g}; both must be > 0")
+    off = {"K[0][1] (skew)": k[0, 1], "K[1][0]": k[1, 0], "K[2][0]": k[2, 0], "K[2][1]": k[2, 1]}
+    bad = {name: value for name, value in off.items() if abs(value) > INTRINSICS_TOLERANCE * max(fx, fy)}
+    require(not bad and abs(k[2, 2] - 1.0) <= INTRINSICS_TOLERANCE,
+             f"{where}: intrinsics must be [[fx, 0, cx], [0, fy, cy], [0, 0, 1]] (got "
+             + (", ".join(f"{n} = {v:g}" for n, v in bad.items()) or f"K[2][2] = {k[2, 2]:g}")
+             + "): training's cameras have no skew term; undistort/rectify the images to a zero-skew pinhole first")
     require(0 <= cx <= width and 0 <= cy <= height,
              f"{where}: principal point (cx, cy) = ({cx:g}, {cy:g}) lies outside the {width}x{height} image; the "
              "intrinsics do not match height/width (resized or cropped images?)")
@@ -298,6 +286,21 @@ def check_scene_box(box, where: str) -> None:
                                                                                              " >= 0"))
 
 
+def check_camera_range(meta: Dict, where: str) -> None:
+    """Every camera centre within :data:`CAMERA_RANGE` half-diagonals of the scene box's centre (the box is the
+    normalised scene, about the unit cube): a camera far outside it is not of this scene (a unit mix-up, a
+    translation in millimetres)."""
+    aabb = np.asarray(meta["scene_box"].get("aabb", [[-1.0] * 3, [1.0] * 3]), dtype=np.float64)
+    centre, half = (aabb[0] + aabb[1]) / 2.0, float(np.linalg.norm(aabb[1] - aabb[0])) / 2.0
+    for i, frame in enumerate(meta["frames"]):
+        position = np.asarray(frame["camtoworld"], dtype=np.float64)[:3, 3]
+        distance = float(np.linalg.norm(position - centre))
+        require(distance <= CAMERA_RANGE * half,
+                 f"{where}: frames[{i}].camtoworld puts the camera {distance:.4g} units from the scene box's centre, "
+                 f"over {CAMERA_RANGE:g}x the box's half-diagonal ({half:.4g}): the poses are not in the scene's "
+                 "normalised frame (units? a missing normalisation?); convert the capture again (casa convert)")
+
+
 # ---------------------------------------------------------------------------- meta
 def _positive_int(meta: Dict, key: str, where: str) -> int:
     value = meta[key]
@@ -319,9 +322,14 @@ def read_meta(data_dir: Path, allow_external_paths: bool = False, check_files: b
     require(meta_path.is_file(), f"{meta_path} not found: expected an sdfstudio-layout dataset "
              f"(create one with `casa synth --output {shlex.quote(str(data_dir))}`)")
     try:
-        meta = json.loads(meta_path.read_text())
+        meta = json.loads(meta_path.read_bytes().decode("utf-8"))
+    except UnicodeDecodeError as err:
+        raise DataFormatError(f"{meta_path} is not UTF-8 text (byte {err.start}: {err.reason}): JSON files are "
+                              "UTF-8; re-save it as UTF-8") from None
     except json.JSONDecodeError as err:
         raise DataFormatError(f"{meta_path} is not valid JSON: {err}") from None
+    except RecursionError:
+        raise DataFormatError(f"{meta_path} is nested too deeply to be a dataset's meta_data.json") from None
     require(isinstance(meta, dict), f"{meta_path}: expected a JSON object at the top level")
     for key in ("height", "width", "frames", "scene_box"):
         require(key in meta, f"{meta_path}: missing top-level key '{key}'")
@@ -369,6 +377,7 @@ def read_meta(data_dir: Path, allow_external_paths: bool = False, check_files: b
                 check_rgb(path, width, height, f"{where}.rgb_path")
             else:
                 check_prior_header(path, key, PRIOR_KEYS[key][1](height, width), f"{where}.{key}")
+    check_camera_range(meta, str(meta_path))
     if unknown_top or unknown_frame:
         parts = []
         if unknown_top:
@@ -388,18 +397,25 @@ def validate_dataset(data_dir: Path, allow_external_paths: bool = False, include
                      check_values: bool = True) -> dict:
     """Everything a training run reads, checked up front: :func:`read_meta`, :func:`read_pairs` and
     (``check_values``) every prior array's values. Returns the meta dict."""
-    from casa_plugin.dataset.pairs import read_pairs
-
     meta = read_meta(data_dir, allow_external_paths=allow_external_paths)
     read_pairs(data_dir, meta, allow_external_paths=allow_external_paths)
     if check_values:
         h, w = int(meta["height"]), int(meta["width"])
         keys = [k for k in PRIOR_KEYS if include_mono_prior or not k.startswith("mono_")]
+        sensor_frames, sensor_valid = 0, 0
         for i, frame in enumerate(meta["frames"]):
             for key in keys:
                 if key in frame:
                     path = dataset_path(data_dir, frame[key], f"frames[{i}].{key}", True)
-                    load_prior(path, key, PRIOR_KEYS[key][1](h, w), f"{Path(data_dir) / META_NAME}: frames[{i}].{key}")
+                    array = load_prior(path, key, PRIOR_KEYS[key][1](h, w),
+                                       f"{Path(data_dir) / META_NAME}: frames[{i}].{key}")
+                    if key == "sensor_depth_path":
+                        sensor_frames += 1
+                        sensor_valid += int(np.count_nonzero(array > 0))
+        require(sensor_frames == 0 or sensor_valid > 0,
+                 f"{Path(data_dir) / META_NAME}: the sensor depth of all {sensor_frames} frame(s) has no valid pixel "
+                 "(every value is 0 = no reading): remove sensor_depth_path from the frames (and has_sensor_depth); "
+                 "evaluation then culls by the cameras' frustums alone, not by frustum and sensor depth")
     return meta
 
 
@@ -413,7 +429,7 @@ def camera_fingerprint(meta: dict, index: int) -> List:
 
 __all__ = [
     "CAMERA_MODELS", "DataFormatError", "MAX_IMAGE_SIDE", "META_NAME", "ROTATION_TOLERANCE", "camera_fingerprint",
-    "check_camtoworld", "check_field_of_view", "check_intrinsics", "check_prior_header", "check_rgb",
+    "check_camera_range", "check_camtoworld", "check_field_of_view", "check_intrinsics", "check_prior_header", "check_rgb",
     "check_scene_box", "check_worldtogt", "dataset_path", "load_prior", "npy_header",
     "read_meta", "require", "validate_dataset",
 ]

@@ -29,7 +29,7 @@ from typing import Dict, List, Optional, Sequence, Tuple
 import numpy as np
 
 from casa_plugin.dataset.frames import dataset_frames
-from casa_plugin.dataset.validate import MAX_IMAGE_SIDE, META_NAME, check_prior_header, read_meta
+from casa_plugin.dataset.validate import MAX_IMAGE_SIDE, META_NAME, DataFormatError, check_prior_header, read_meta
 from casa_plugin.geometry.camera import View
 
 
@@ -40,6 +40,11 @@ def load_depth(view: View) -> np.ndarray:
         raise ValueError("this view has no sensor depth")
     check_prior_header(Path(view.depth_path), "sensor_depth_path", (view.height, view.width), "sensor depth")
     depth = np.load(view.depth_path, allow_pickle=False).astype(np.float32)
+    negative = int(np.count_nonzero(depth < 0))
+    if negative:
+        raise DataFormatError(f"{view.depth_path}: sensor depth has {negative} negative value(s) (min "
+                              f"{float(np.nanmin(depth)):.4g}): the layout stores depth >= 0 with 0 = no reading; set "
+                              "invalid pixels to 0")
     depth = np.where(np.isfinite(depth), depth, 0.0) * view.depth_scale
     return depth.astype(np.float32)
 
@@ -99,8 +104,10 @@ def vertices_seen(vertices: np.ndarray, views: Sequence[View], depth_tolerance: 
     """
     vertices = np.asarray(vertices, dtype=np.float64)
     seen = np.zeros(len(vertices), dtype=bool)
+    valid_depth = 0
     for view in views:
         depth = load_depth(view) if depth_tolerance is not None else None
+        valid_depth += int(np.count_nonzero(depth > 0)) if depth is not None else 0
         for s in range(0, len(vertices), chunk):
             todo = np.nonzero(~seen[s:s + chunk])[0] + s
             if len(todo) == 0:
@@ -116,6 +123,10 @@ def vertices_seen(vertices: np.ndarray, views: Sequence[View], depth_tolerance: 
                 d = np.where(ok, depth[i * ok, j * ok], 0.0)
                 ok &= (d <= 0) | (z <= d + depth_tolerance)
             seen[todo[ok]] = True
+    if depth_tolerance is not None and views and valid_depth == 0:
+        raise DataFormatError(f"the sensor depth of all {len(views)} views has no valid pixel (every value is 0 = no "
+                              "reading): frustum-depth culling would be frustum culling; use --cull frustum, or fix "
+                              "the sensor depth")
     return seen
 
 

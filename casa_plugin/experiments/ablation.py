@@ -41,11 +41,14 @@ from pathlib import Path
 from typing import Dict, List, Optional, Sequence
 
 from casa_plugin import exit_codes
-from casa_plugin.experiments.ablation_report import RESULT_STATES, REGIONS, outcome, write_curve, write_table
+from casa_plugin.experiments.ablation_jobs import CHILDREN, Interrupted  # noqa: F401 (importers)
+from casa_plugin.experiments.ablation_report import (RESULT_STATES, REGIONS, outcome, provenance_warnings,
+                                                   write_curve, write_table)
 from casa_plugin.experiments.ablation_tables import XI_CONSTANT_FLAG, load_table, row_slug, selected_rows
 from casa_plugin.experiments.config_diff import COMMAND_FILE
 from casa_plugin.experiments.identity import run_identity, same_flag_set, task_identity
 from casa_plugin.experiments.output_lock import LOCK_FILE, LockHeld, OutputLock  # noqa: F401 (importers)
+from casa_plugin.experiments.provenance import run_provenance
 from casa_plugin.experiments.stages import budget_flags
 from casa_plugin.fileio import atomic_write_json
 
@@ -56,10 +59,6 @@ GT_PARTS_FILE = "gt_mesh_parts.npz"
 NO_SURFACE_METRICS = {"acc": None, "comp": None, "prec": None, "recall": 0.0, "fscore": 0.0}
 #: the environment a child gets: it dies with this runner (casa_plugin.cli.die_with_parent reads it)
 DIE_WITH_PARENT = "CASA_DIE_WITH_PARENT"
-
-
-class Interrupted(KeyboardInterrupt):
-    """A child was interrupted (exit 130 or a signal): the runner stops, the row resumes next time."""
 
 
 def _casa(*args: str) -> List[str]:
@@ -73,13 +72,28 @@ def _shown(cmd: List[str]) -> str:
 
 
 def _run(cmd: List[str], log: Path, env: Optional[Dict[str, str]] = None) -> int:
-    """Run a child (its output appended to ``log``) that dies with this process; its exit code."""
+    """Run a child (its output appended to ``log``) that dies with this process; its exit code.
+
+    The child is one of the runner's :data:`~.ablation_jobs.CHILDREN`: an interrupted runner stops it (SIGTERM,
+    then SIGKILL after a bounded wait) and then this returns 130 (interrupted) whatever the child's own status;
+    while the runner stops, no child starts (130 at once). Interrupted while waiting here (the main thread), it
+    stops its child the same way before the interruption goes on."""
     child_env = dict(os.environ if env is None else env)
     child_env[DIE_WITH_PARENT] = str(os.getpid())
     with log.open("a") as handle:
         handle.write(f"\n$ {shlex.join(cmd)}\n")
         handle.flush()
-        return subprocess.run(cmd, stdout=handle, stderr=subprocess.STDOUT, env=child_env).returncode
+        proc = CHILDREN.start(cmd, stdout=handle, stderr=subprocess.STDOUT, env=child_env)
+        if proc is None:  # the runner is stopping
+            return exit_codes.INTERRUPTED
+        try:
+            code = proc.wait()
+        except BaseException:  # Ctrl-C / SIGTERM reached this runner while it waited here
+            CHILDREN.stop([proc])
+            raise
+        finally:
+            stopped = CHILDREN.finish(proc)
+        return exit_codes.INTERRUPTED if stopped else code
 
 
 def interrupted(code: int) -> bool:
@@ -242,12 +256,16 @@ class RowRun:
     # ------------------------------------------------------------------ the stages
     def train_mesh_and_evaluate(self) -> Dict:
         self.start = time.time()
+        # where and from what code it trains (a resume on other code or another machine keeps the earlier record)
+        self.status["provenance"] = run_provenance(self.env, self.previous.get("provenance"))
         self._write(state="running")  # a killed run is recognised (and resumed) next time
         # resume only a run of these very flags; anything else left in the folder is removed, never mixed in
         resumable = (self.previous.get("state") in ("running", "failed", "interrupted") and self.same_flags
                      and (self.run_dir / "config.yml").is_file()
                      and bool(_checkpoint_steps(self.run_dir / "nerfstudio_models")))
         code = _train(self.train, self.run_dir, self.row_dir, self.log, resumable, self.status, self.label, self.env)
+        if not self.status.get("resumed"):  # trained from the start: nothing of an earlier run's code or machine
+            self.status["provenance"].pop("resumed_from", None)
         total = (_read_json(self.run_dir / COMMAND_FILE) or {}).get("max_num_iterations")
         if code == 0 and total and not self.status.get("resumed"):  # a whole training in one go: time per step
             self.status["seconds_per_step"] = round((time.time() - self.start) / int(total), 4)
@@ -384,10 +402,36 @@ def run_tables(names: Sequence[str], data: Path, out: Path, recipe: str, iterati
             raise RuntimeError(f"--report-only: {out} does not exist; it reads the results of an earlier casa ablate")
         return _run_tables(names, data, out, recipe, iterations, seeds, resolution, extra, rows, curve_every, jobs,
                            slurm, report_only=True)
+    existed = out.exists()
     out.mkdir(parents=True, exist_ok=True)
-    with OutputLock(out, wait=wait):
-        return _run_tables(names, data, out, recipe, iterations, seeds, resolution, extra, rows, curve_every, jobs,
-                           slurm)
+    try:
+        with OutputLock(out, wait=wait):
+            check_settings(names, rows, recipe, extra)
+            return _run_tables(names, data, out, recipe, iterations, seeds, resolution, extra, rows, curve_every,
+                               jobs, slurm)
+    except SettingsRefused:
+        if not existed and not any(out.iterdir()):  # refused before anything was written: leave no folder
+            out.rmdir()
+        raise
+
+
+class SettingsRefused(RuntimeError):
+    """A flag given to every row (after ``--``) is out of its range; the message names it."""
+
+
+def check_settings(names: Sequence[str], rows: Optional[Sequence[str]], recipe: str, extra: Sequence[str]) -> None:
+    """The flags after ``--`` (every row gets them) checked once per method of the selected rows, before any row
+    runs: a setting out of its range is one line here instead of a failed training in every row (the rows' own
+    flags are the tables' and are checked by the tests). Raises :class:`SettingsRefused`."""
+    from casa_plugin.experiments.stages import build_config, trainer_argv
+    from casa_plugin.ns.settings import SettingsError
+
+    methods = sorted({row["method"] for name in names for row in selected_rows(load_table(name), rows)})
+    for method in methods:
+        try:
+            build_config(method, trainer_argv(method, recipe, None, Path("outputs"), None, "run", list(extra)))
+        except SettingsError as err:
+            raise SettingsRefused(f"{err} (in the flags given to every row)") from None
 
 
 def _slurm_job(table, row, seed, data, out, recipe, iterations, resolution, thresholds, extra, curve_every, threads):
@@ -455,6 +499,9 @@ def _run_tables(names, data, out, recipe, iterations, seeds, resolution, extra, 
                     s for s in (_read_json(_row_dir(out, name, row["name"], seed) / "status.json") for seed in seeds)
                     if s is not None]
         written.append(write_table(table, statuses_of, out, header))
+        if report_only:  # a difference between runs of other machines or code is not the rows' alone
+            for line in provenance_warnings(table, statuses_of):
+                print(f"casa ablate: warning: {line}", file=sys.stderr, flush=True)
         curve = write_curve(table, statuses_of, out)
         if curve is not None:
             written.append(curve)

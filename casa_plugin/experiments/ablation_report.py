@@ -5,13 +5,15 @@ columns, regional and thin-part scores, prior mass, the commands, the machine) a
 from __future__ import annotations
 
 import csv
+import json
 import os
 import platform
 import statistics
 from pathlib import Path
 from typing import Dict, List, Optional, Sequence
 
-from casa_plugin.experiments.ablation_tables import METRIC_LABELS
+from casa_plugin.experiments import provenance as P
+from casa_plugin.experiments.ablation_tables import METRIC_LABELS, row_slug
 
 REGIONS = ("planar", "transitional", "high_frequency")
 #: a row's outcomes that are results (a rerun with the same flags keeps them): a mesh evaluated, or a
@@ -20,7 +22,7 @@ RESULT_STATES = ("finished", "no-surface")
 #: the columns of OUT/<table>.csv, one line per row and seed
 CSV_FIELDS = ["table", "row", "seed", "state", "acc", "comp", "prec", "recall", "fscore",
               *[f"fscore_{k}" for k in REGIONS], "thin_recall", "thin_precision", "prior_mass", "prior_mass_relative",
-              "lambda_base", "xi_mean", "seconds_per_step"]
+              "lambda_base", "xi_mean", "seconds_per_step", "commit", "dirty", "cpu", "threads"]
 
 
 def _mean_spread(values: Sequence[Optional[float]], digits: int = 3) -> str:
@@ -57,12 +59,60 @@ def _thin(run: Dict, key: str) -> Optional[float]:
     return ((run.get("parts") or {}).get("thin") or {}).get(key)
 
 
+#: the scores of a casa eval json or a row's status.json that the tables and the run page compute with
+SCORE_KEYS = (("metrics", ("acc", "comp", "prec", "recall", "fscore")), ("regions", REGIONS),
+              ("parts.thin", ("recall", "prec")), ("prior_mass", ("prior_mass", "relative_to_baseline", "lambda_base")),
+              ("caladt_xi", ("xi_mean",)), ("", ("seconds_per_step",)))
+
+
+def not_a_number(record: Dict, path: Path) -> Optional[str]:
+    """One line naming ``path`` and the first score of ``record`` (:data:`SCORE_KEYS`, casa eval's
+    ``regions.NAME.fscore`` and each ``curve`` point's numbers included) that is neither a number nor empty
+    (null), e.g. ``"fscore": "0.9"``; None when every score is a number."""
+    def problem(key: str, value) -> Optional[str]:
+        if value is None or (isinstance(value, (int, float)) and not isinstance(value, bool)):
+            return None
+        return (f"{path}: '{key}' is {json.dumps(value)[:60]} ({type(value).__name__}), not a number: the file was "
+                "edited or written by another tool; write the value as a plain number (no quotes) or null, or make "
+                "the file again (casa eval writes metrics.json, casa ablate a row's status.json)")
+
+    if not isinstance(record, dict):
+        return f"{path}: holds {type(record).__name__}, not a JSON object of scores: make the file again with casa eval"
+    for group, keys in SCORE_KEYS:
+        values = record
+        for part in filter(None, group.split(".")):
+            values = values.get(part) if isinstance(values, dict) else None
+        if values is None:
+            continue
+        if not isinstance(values, dict):
+            return problem(group, values) if not isinstance(values, (int, float)) else None
+        for key in keys:
+            value = values.get(key)
+            if group == "regions" and isinstance(value, dict):  # casa eval: {name: {fscore, recall, ...}}
+                key, value = f"{key}.fscore", value.get("fscore")
+            found = problem(f"{group}.{key}" if group else key, value)
+            if found:
+                return found
+    for n, point in enumerate(record.get("curve") or []):
+        for key, value in (point.items() if isinstance(point, dict) else ()):
+            found = problem(f"curve[{n}].{key}", value)
+            if found:
+                return found
+    return None
+
+
 def write_table(table: Dict, statuses: Dict[str, List[Dict]], out: Path, header: str) -> Path:
     """``OUT/<table>.md`` and ``.csv``: mean (± std over seeds) of the paper's columns, regional and thin-part
     scores, and each row's prior mass M (absolute and relative to the static-threshold baseline) and lambda_base."""
     columns = table["columns"]
+    for row in table["rows"]:  # a score that is not a number (a hand-edited file) is one line, not a traceback
+        for r in statuses.get(row["name"], []):
+            found = not_a_number(r, out / "runs" / table["table"] / row_slug(row["name"]) / f"seed{r.get('seed')}"
+                                 / "status.json")
+            if found:
+                raise RuntimeError(found)
     extra_columns = ["F planar", "F transitional", "F high-freq", "thin recall", "thin prec", "M", "M / M_base",
-                     "λ_base", "s/step", "paper F", "seeds"]
+                     "λ_base", "s/step", "paper F", "seeds", "commit", "machine"]
     md = [f"# {table['caption']}", "", header, "",
           "| Row | " + " | ".join([METRIC_LABELS[c] for c in columns] + extra_columns) + " |",
           "|---" * (len(columns) + len(extra_columns) + 1) + "|"]
@@ -91,7 +141,8 @@ def write_table(table: Dict, statuses: Dict[str, List[Dict]], out: Path, header:
         notes += [f"seed {r['seed']}: " + (f"FAILED at {r.get('failed_stage')}" if r.get("state") == "failed"
                                            else "not finished") for r in failed]
         seeds = f"{len(done)}/{len(runs)}" + (f" ({'; '.join(notes)})" if notes else "")
-        md.append(f"| {row['name']} | " + " | ".join(cells) + f" | {seeds} |")
+        md.append(f"| {row['name']} | " + " | ".join(cells) + f" | {seeds} | {_per_seed(runs, P.commit_text)} | "
+                  f"{_per_seed(runs, P.machine_text)} |")
         for r in runs:
             rec = {"table": table["table"], "row": row["name"], "seed": r["seed"], "state": r.get("state")}
             rec.update({c: (r.get("metrics") or {}).get(c) for c in ("acc", "comp", "prec", "recall", "fscore")})
@@ -101,6 +152,9 @@ def write_table(table: Dict, statuses: Dict[str, List[Dict]], out: Path, header:
                        prior_mass=_mass(r, "prior_mass"), prior_mass_relative=_mass(r, "relative_to_baseline"),
                        lambda_base=_mass(r, "lambda_base"), xi_mean=(r.get("caladt_xi") or {}).get("xi_mean"),
                        seconds_per_step=r.get("seconds_per_step"))
+            prov = r.get("provenance") or {}
+            rec.update(commit=prov.get("commit"), dirty=prov.get("dirty"), cpu=prov.get("cpu"),
+                       threads=prov.get("threads"))
             rows_csv.append(rec)
             for part, score in sorted(((r.get("parts") or {}).get("per_part") or {}).items()):
                 parts_csv.append({"table": table["table"], "row": row["name"], "seed": r["seed"], "part": part,
@@ -113,7 +167,10 @@ def write_table(table: Dict, statuses: Dict[str, List[Dict]], out: Path, header:
            "paper F: the paper's F-score for its row (ScanNet, 240k iterations on a GPU; not comparable in value, "
            "only in order). A run whose field has no surface "
            "(its zero level set never crosses the scene box) scores F = 0 and recall 0, and enters the mean so; its "
-           "accuracy, completeness and precision are undefined and left out.", "",
+           "accuracy, completeness and precision are undefined and left out. "
+           "commit / machine: the code's commit (+dirty: tracked files differed from it) and the CPU model and "
+           "thread count each seed's training ran with (status.json's provenance; 'before provenance': a run "
+           "recorded before runs kept one).", "",
            "Commands (one row, one seed; the other seeds differ only in --machine.seed). Each training command "
            "lists every option that differs from the defaults of the code that ran it, so it reproduces the run "
            "whatever the recipe files say later:", ""]
@@ -136,6 +193,47 @@ def write_table(table: Dict, statuses: Dict[str, List[Dict]], out: Path, header:
             writer.writeheader()
             writer.writerows(parts_csv)
     return path
+
+
+def _per_seed(runs: Sequence[Dict], text) -> str:
+    """One cell from the runs' provenance: the value when every seed agrees, else each seed's."""
+    values = [text(r.get("provenance")) for r in runs]
+    if len(set(values)) <= 1:
+        return values[0] if values else ""
+    return "; ".join(f"seed {r.get('seed')}: {v}" for r, v in zip(runs, values))
+
+
+def reference_row(table: Dict) -> str:
+    """The row a table's differences (Δ) are taken to: the table's ``reference``, else its first row
+    (MonoSDF (uniform) in every table)."""
+    return table.get("reference") or table["rows"][0]["name"]
+
+
+def provenance_warnings(table: Dict, statuses: Dict[str, List[Dict]]) -> List[str]:
+    """One line for each Δ (a row's result minus the reference row's at the same seed) whose two runs came from
+    different machines (CPU model, threads) or different code (commit, or a dirty tree against a clean one). A
+    pair where either run has no provenance (a run before runs kept one) cannot be told and is not listed."""
+    reference = reference_row(table)
+    by_seed = {r.get("seed"): r for r in statuses.get(reference, []) if r.get("state") in RESULT_STATES}
+    lines = []
+    for row in table["rows"]:
+        if row["name"] == reference:
+            continue
+        for run in statuses.get(row["name"], []):
+            base = by_seed.get(run.get("seed"))
+            if run.get("state") not in RESULT_STATES or base is None:
+                continue
+            mine, theirs = run.get("provenance"), base.get("provenance")
+            found = P.differences(mine, theirs)
+            what = []
+            if "machine" in found:
+                what.append(f"different machines ({P.machine_text(mine)} vs {P.machine_text(theirs)})")
+            if "commit" in found:
+                what.append(f"different commits ({P.commit_text(mine)} vs {P.commit_text(theirs)})")
+            if what:
+                lines.append(f"{table['table']}: Δ of '{row['name']}' to '{reference}' at seed {run.get('seed')} "
+                             f"compares runs from {' and '.join(what)}")
+    return lines
 
 
 #: the curve figure's panels: (curve.csv column, axis label); a panel whose column no run has is left out

@@ -335,12 +335,19 @@ def write_run_page(run_dir: Path, output: Path, data: Optional[Path] = None, mes
     from casa_plugin.core.metrics import nearest_distances
     from casa_plugin.evaluation.meshes import MeshFileError, load_mesh
     from casa_plugin.fileio import atomic_write_bytes
-    from casa_plugin.ns.checkpoint import CheckpointError, read_config
+    from casa_plugin.ns.checkpoint import CheckpointError
+    from casa_plugin.ns.run_reader import read_config
+
+    from casa_plugin.experiments.ablation_report import not_a_number
 
     files = find_run(run_dir, mesh, metrics)
     result = _read_json(files.metrics)
-    if result is None or "metrics" not in result:
+    if not isinstance(result, dict) or "metrics" not in result:
         raise RunPageError(f"{files.metrics} is not the output of `casa eval` (no 'metrics'): rerun casa eval")
+    for record, path in ((result, files.metrics), (files.status, files.row_dir and files.row_dir / "status.json")):
+        found = not_a_number(record, path) if record else None
+        if found:  # e.g. "fscore": "0.9": one line naming the file and the key, not a traceback in the table
+            raise RunPageError(found)
     try:
         config = read_config(files.run_dir / "config.yml")
     except CheckpointError as err:
@@ -380,9 +387,14 @@ def _reference_row(reference: Optional[Tuple[str, Path]]) -> Optional[Tuple[str,
     """(name, casa eval result, prior mass) of the row to compare with, or None."""
     if reference is None:
         return None
+    from casa_plugin.experiments.ablation_report import not_a_number
+
     ref_result = _read_json(reference[1])
-    if ref_result is None or "metrics" not in ref_result:
+    if not isinstance(ref_result, dict) or "metrics" not in ref_result:
         raise RunPageError(f"--reference {reference[1]} is not a casa eval json or an ablation status.json")
+    found = not_a_number(ref_result, reference[1])
+    if found:
+        raise RunPageError(f"--reference {found}")
     ref_mass = ref_result.get("prior_mass") or (_read_json(Path(reference[1]).parent / "status.json") or {}).get(
         "prior_mass")
     return reference[0], ref_result, ref_mass

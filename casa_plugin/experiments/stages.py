@@ -9,8 +9,10 @@ must end where training ends); :func:`budget_flags` is the only place that write
 
 from __future__ import annotations
 
+import contextlib
+import shlex
 from pathlib import Path
-from typing import List, Optional
+from typing import Iterator, List, Optional
 
 METHODS = ("casa-monosdf", "casa-sdf")
 
@@ -65,6 +67,51 @@ def validate_training_data(config) -> None:
                      include_mono_prior=parser.include_mono_prior)
 
 
+class RunFolderTaken(RuntimeError):
+    """A training was asked to write into a run folder that holds another run (or that another training holds)."""
+
+
+@contextlib.contextmanager
+def own_run_folder(run_dir: Path, overwrite: bool = False, resume: bool = False,
+                   owner: str = "casa train") -> Iterator[Path]:
+    """Hold ``run_dir`` for one training: a lock with this process's PID and host (a second training into it is
+    refused while this one runs), and a folder that holds a run (a checkpoint:
+    :func:`casa_plugin.run_folder.holds_run`) is refused unless ``resume`` (continue that run) or ``overwrite``
+    (its config, checkpoints, event files and casa's records are removed first, and named). A refusal deletes
+    nothing. The files of a training that saved no checkpoint are replaced, with a line.
+
+    Raises:
+        RunFolderTaken: the folder is held by another training, or holds a run and neither flag was given.
+    """
+    from casa_plugin.experiments.output_lock import TRAIN_LOCK_FILE, LockHeld, OutputLock
+    from casa_plugin.run_folder import holds_run, remove_run, run_entries
+
+    run_dir = Path(run_dir)
+    lock = OutputLock(run_dir, lock_file=TRAIN_LOCK_FILE, owner=owner)
+    try:
+        lock.acquire()
+    except LockHeld as err:
+        raise RunFolderTaken(str(err)) from None
+    try:
+        if not resume and holds_run(run_dir):
+            if not overwrite:
+                held = ", ".join(p.name for p in run_entries(run_dir))
+                raise RunFolderTaken(
+                    f"{run_dir} already holds a run ({held}); nothing was changed. Continue it with `casa train "
+                    f"--resume {shlex.quote(str(run_dir))}`, train into another folder (--timestamp NAME), or replace "
+                    "it with --overwrite")
+            removed = remove_run(run_dir)
+            print(f"{owner}: replacing the run in {run_dir} (removed {', '.join(p.name for p in removed)})",
+                  flush=True)
+        elif not resume and run_entries(run_dir):  # a training that saved no checkpoint: nothing to resume
+            removed = remove_run(run_dir)
+            print(f"{owner}: {run_dir} held a training that saved no checkpoint; replacing its files (removed "
+                  f"{', '.join(p.name for p in removed)})", flush=True)
+        yield run_dir
+    finally:
+        lock.release()
+
+
 def train(config) -> Path:
     """Train a parsed TrainerConfig in this process (nerfstudio's ``ns-train`` main); returns its config.yml."""
     from nerfstudio.scripts.train import main as ns_train_main
@@ -73,4 +120,5 @@ def train(config) -> Path:
     return config.get_base_dir() / "config.yml"
 
 
-__all__ = ["METHODS", "budget_flags", "build_config", "train", "trainer_argv", "validate_training_data"]
+__all__ = ["METHODS", "RunFolderTaken", "budget_flags", "build_config", "own_run_folder", "train", "trainer_argv",
+           "validate_training_data"]

@@ -32,6 +32,7 @@ from casa_plugin.core.neus import neus_alpha
 from casa_plugin.ns.field import CasaSDFField, CasaSDFFieldConfig
 from casa_plugin.ns.keys import SHARPNESS, U_SEM, XI
 from casa_plugin.ns.progress import TrainingProgress
+from casa_plugin.ns.settings import first_problem, flag, integer_problem, number_problem, refuse_problem
 
 
 #: field units: how far from a point with an undefined autograd normal (the contraction's origin) it is queried
@@ -89,20 +90,40 @@ class CaladtConfig:
     """'lattice', in training: the corners that steps find not yet computed are queued and computed together,
     in one normal query, every this many steps; meanwhile a queued corner keeps its value from before the last
     refresh, or 0 if it never had one (1 = at once, every step; renders and evaluation always compute at once)."""
-    def problem(self) -> Optional[str]:
-        """What is wrong with these settings, in one line naming the flag, or None (checked before training)."""
-        for flag in ("lattice-resolution", "lattice-refresh", "lattice-fill-every"):
-            value = getattr(self, flag.replace("-", "_"))
-            if int(value) < 1:
-                return f"--pipeline.model.caladt.{flag} must be an integer >= 1 (got {value})"
-        if not self.tau_0 < self.tau_1:
-            return (f"--pipeline.model.caladt.tau-0 must be below tau-1 (got {self.tau_0} and {self.tau_1}): the gate "
-                    "opens between them")
-        return None
-
     radius: Optional[float] = None
     """R, radius of the scene's bounding sphere in the field frame; None = the dataset's scene_box radius
     (meta_data.json scene_box.radius), else the half-diagonal of the scene box."""
+
+    def __post_init__(self) -> None:
+        refuse_problem(self)
+
+    def problem(self) -> Optional[str]:
+        """What is wrong with these settings, in one line naming the flag and its allowed range, or None
+        (:mod:`casa_plugin.ns.settings`). lambda-h 0 is the documented way to turn CALADT off."""
+        def name(field_name: str) -> str:
+            return flag("CaladtConfig", field_name)
+
+        return first_problem(
+            number_problem(self.lambda_h, name("lambda_h"), low=0.0,
+                           why="a negative lambda_H makes the sharpness factor 1 + g lambda_H xi^alpha_H negative; "
+                               "0 turns CALADT off"),
+            number_problem(self.alpha_h, name("alpha_h"), low=0.0, low_open=True),
+            number_problem(self.tau_0, name("tau_0"), low=0.0, high=1.0, why="tau = step / max-num-iterations"),
+            number_problem(self.tau_1, name("tau_1"), low=0.0, high=1.0, why="tau = step / max-num-iterations"),
+            None if self.tau_0 < self.tau_1 else
+            f"{name('tau_0')} must be below {name('tau_1')} (got {self.tau_0} and {self.tau_1}): the gate opens "
+            "between them",
+            number_problem(self.xi_constant, name("xi_constant"), low=0.0, high=1.0, why="xi = tanh(...) lies in [0, 1]"),
+            number_problem(self.band_m, name("band_m"), low=0.0, low_open=True, why="metres around the surface"),
+            number_problem(self.delta_rel, name("delta_rel"), low=0.0, high=1.0, low_open=True,
+                           why="the finite-difference step delta = delta-rel x R"),
+            number_problem(self.curvature_scale_m, name("curvature_scale_m"), low=0.0, low_open=True),
+            number_problem(self.xi_quantile, name("xi_quantile"), low=0.0, high=1.0, low_open=True, high_open=True),
+            *(integer_problem(getattr(self, f), name(f), 1) for f in
+              ("lattice_resolution", "lattice_refresh", "lattice_fill_every")),
+            None if self.radius is None else number_problem(self.radius, name("radius"), low=0.0, low_open=True),
+        )
+
 
 
 @dataclass

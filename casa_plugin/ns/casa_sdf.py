@@ -28,6 +28,7 @@ from casa_plugin.ns.caladt import CaladtConfig, CaladtSDFField, CaladtSDFFieldCo
 from casa_plugin.ns.keys import PRIOR_WEIGHT, U_PHOTO, U_SEM, U_TOTAL
 from casa_plugin.ns.model import CasaMonoSDFModel, CasaMonoSDFModelConfig
 from casa_plugin.ns.progress import TrainingProgress
+from casa_plugin.ns.settings import first_problem, flag, integer_problem, number_problem, refuse_problem
 
 
 @dataclass
@@ -69,6 +70,36 @@ class SauaConfig:
     """Log a TensorBoard histogram of w_prior every N steps; 0 (default): every max-num-iterations / 20 steps, so
     every run has 20 of them; -1: never."""
 
+    def __post_init__(self) -> None:
+        refuse_problem(self)
+
+    def problem(self) -> Optional[str]:
+        """What is wrong with these settings, in one line naming the flag and its allowed range, or None
+        (:mod:`casa_plugin.ns.settings`). schedule 'uniform' is the documented way to turn SAUA off."""
+        def name(field_name: str) -> str:
+            return flag("SauaConfig", field_name)
+
+        annealed = self.schedule in ANNEALED
+        return first_problem(
+            None if self.schedule in SCHEDULES else f"{name('schedule')} must be one of {', '.join(SCHEDULES)} "
+                                                    f"(got {self.schedule!r})",
+            None if self.sources in SOURCES else f"{name('sources')} must be one of {', '.join(SOURCES)} "
+                                                 f"(got {self.sources!r})",
+            None if self.lambda_base == "matched" else number_problem(
+                self.lambda_base, name("lambda_base"), low=0.0, low_open=True,
+                why="the prior strength; 'matched' sets it from a reference row's prior mass"),
+            number_problem(self.eta, name("eta"), low=0.0, low_open=annealed,
+                           why=f"eta = 0 makes the {self.schedule} schedule a constant weight; to turn SAUA off use "
+                               f"{name('schedule')} uniform" if annealed else ""),
+            number_problem(self.eps, name("eps"), low=0.0, low_open=True,
+                           why="epsilon keeps 1 - U_total + eps above 0"),
+            number_problem(self.threshold, name("threshold"), low=0.0, high=1.0, low_open=True,
+                           why="U_total lies in [0, 1]; a threshold <= 0 keeps no prior pixel"),
+            number_problem(self.release_power, name("release_power"), low=0.0),
+            integer_problem(self.histogram_every, name("histogram_every"), -1,
+                            why="0 = 20 histograms per run, -1 = never"),
+        )
+
 
 @dataclass
 class CasaSDFModelConfig(CasaMonoSDFModelConfig):
@@ -98,6 +129,18 @@ def field_units_per_metre(metadata: dict) -> float:
     return float(metadata.get("depth_scale_to_field", 1.0)) / metres_per_data_unit
 
 
+def mechanisms_off(config: "CasaSDFModelConfig") -> List[str]:
+    """The mechanisms these settings turn off, each in the documented way, as lines for the training's log."""
+    lines = []
+    if config.caladt.lambda_h == 0.0:
+        lines.append("CALADT is off (--pipeline.model.caladt.lambda-h 0): one global NeuS sharpness")
+    elif config.caladt.signal == "fixed":
+        lines.append("CALADT is off (--pipeline.model.caladt.signal fixed: xi = 0): one global NeuS sharpness")
+    if config.saua.schedule == "uniform":
+        lines.append("SAUA is off (--pipeline.model.saua.schedule uniform): every prior weight is 1")
+    return lines
+
+
 #: TensorBoard histograms of w_prior per run (histogram-every 0)
 HISTOGRAMS_PER_RUN = 20
 #: the U_total bins of the per-ray prior-weight means logged every step (saua_w_prior_mean_u<lo>-<hi>)
@@ -109,7 +152,8 @@ CALADT_XI_FILE = "caladt_xi.json"
 
 
 class CasaSDFModel(CasaMonoSDFModel):
-    """casa-monosdf with a CALADT field; tau = step / max_num_iterations drives g(tau)."""
+    """casa-monosdf with a CALADT field; tau = (step - the step CASA was turned on) / max_num_iterations drives g(tau)
+    and SAUA's annealing (:class:`~casa_plugin.ns.progress.TrainingProgress`)."""
 
     config: CasaSDFModelConfig
     field: CaladtSDFField

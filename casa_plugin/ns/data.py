@@ -32,6 +32,7 @@ from casa_plugin.geometry.coordinate_frames import homogeneous, opencv_to_opengl
 from casa_plugin.dataset.pairs import read_pairs
 from casa_plugin.dataset.validate import DataFormatError, dataset_path, load_prior, read_meta, require
 from casa_plugin.ns.keys import PRIOR_MASK
+from casa_plugin.ns.settings import flag, number_problem, refuse_problem
 
 
 @dataclass
@@ -214,6 +215,14 @@ class SingleImagePixelSamplerConfig(PixelSamplerConfig):
     """Weight each ray's colour loss by p_uniform / q (q = the mixture (1 - rho) / N + rho U / sum U the ray was drawn
     from): the unbiased form, whose expected colour loss is the uniform sampler's. False: the biased form, which
     gives the guided pixels more weight in the colour loss."""
+
+    def __post_init__(self) -> None:
+        refuse_problem(self)
+
+    def problem(self) -> Optional[str]:
+        """What is wrong with these settings, in one line naming the flag, or None (:mod:`casa_plugin.ns.settings`)."""
+        return number_problem(self.guided_share, flag("SingleImagePixelSamplerConfig", "guided_share"), low=0.0,
+                              high=1.0, why="the share of each batch's rays drawn by U_total")
 
 
 class SingleImagePixelSampler(PixelSampler):

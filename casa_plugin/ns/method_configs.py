@@ -29,6 +29,10 @@ from casa_plugin.ns.pipeline import CasaPipeline
 from casa_plugin.ns.uncertainty_datamanager import CasaUncertaintyDataManagerConfig
 from casa_plugin.ns.schedulers import WarmupCosineSchedulerConfig
 from casa_plugin.ns.trainer import CasaTrainer
+from casa_plugin.ns.settings import install_one_line_errors
+
+# ns-train builds the config inside its own entry point: a casa setting it refuses is printed as one line
+install_one_line_errors()
 
 #: the paper's schedule: warm-up to 5e-4 over 5k steps, cosine to 2.5e-5 (= 0.05 x 5e-4) at 240k
 PAPER_MAX_STEPS = 240_000

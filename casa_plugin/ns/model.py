@@ -31,6 +31,7 @@ from casa_plugin.core import prior_losses
 from casa_plugin.ns.keys import NORMALS, PRIOR_MASK, PSI, RGB_WEIGHT, SHARPNESS, XI
 from casa_plugin.ns.field import CasaSDFField, CasaSDFFieldConfig
 from casa_plugin.ns.host_memory import keep_freed_memory
+from casa_plugin.ns.settings import first_problem, flag, integer_problem, number_problem, refuse_problem
 
 
 @dataclass
@@ -76,6 +77,21 @@ class CasaMonoSDFModelConfig(NeuSModelConfig):
     lpips_alexnet_weights: Optional[Path] = None
     """Local torchvision AlexNet weights (alexnet-owt-7be5be79.pth) for LPIPS; without it LPIPS is
     reported as unavailable (nothing is downloaded)."""
+
+    def __post_init__(self) -> None:
+        refuse_problem(self)
+
+    def problem(self) -> Optional[str]:
+        """What is wrong with the loss weights and sample counts, in one line naming the flag, or None
+        (:mod:`casa_plugin.ns.settings`). A multiplier of 0 turns its loss off."""
+        return first_problem(
+            *(number_problem(getattr(self, name), flag("model", name), low=0.0, why="a loss weight; 0 turns it off")
+              for name in ("eikonal_loss_mult", "mono_normal_loss_mult", "mono_depth_loss_mult",
+                           "sensor_depth_loss_mult")),
+            integer_problem(self.num_samples, flag("model", "num_samples"), 1),
+            integer_problem(self.num_samples_importance, flag("model", "num_samples_importance"), 0),
+            integer_problem(self.cos_anneal_end, flag("model", "cos_anneal_end"), 0),
+        )
 
 
 class HostLPIPS:

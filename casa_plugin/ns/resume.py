@@ -7,8 +7,9 @@ and SAUA's annealing clip there), and the cosine learning-rate schedule, whose s
 with the checkpoint, runs past its end.
 
 ``resume_run`` continues the same run instead: it reads the run's own ``config.yml`` (T, the
-data, every flag), loads the newest readable checkpoint k of its ``nerfstudio_models/`` (the
-trainer's rule, ``casa_plugin.ns.trainer``), and trains steps k + 1 ... T - 1 in the same folder.
+data, every flag), finds the newest readable checkpoint k of its ``nerfstudio_models/`` and loads
+exactly that file, weights-only, through casa's trainer (``casa_plugin.ns.trainer``), and trains steps
+k + 1 ... T - 1 in the same folder.
 tau is measured against T (the model takes T from the config at setup) and the learning rate
 continues the restored schedule (its max steps are T's), so both equal those of an
 uninterrupted run at every step. The random streams are seeded anew (from the config's seed), so
@@ -18,7 +19,6 @@ batches after k differ from the uninterrupted run's. Single process only.
 from __future__ import annotations
 
 from pathlib import Path
-
 
 from casa_plugin.ns.checkpoint import CheckpointError
 
@@ -33,7 +33,8 @@ def resume_run(run_dir: Path) -> int:
     Returns the number of steps trained (0 when the run had already finished)."""
     from nerfstudio.scripts.train import _set_random_seed
 
-    from casa_plugin.ns.checkpoint import checkpoint_files, load_run_config, newest_readable_checkpoint
+    from casa_plugin.ns.checkpoint import checkpoint_files, newest_readable_checkpoint
+    from casa_plugin.ns.run_reader import load_run_config
 
     run_dir = Path(run_dir)
     config = load_run_config(run_dir)
@@ -42,26 +43,29 @@ def resume_run(run_dir: Path) -> int:
     if not checkpoint_files(ckpt_dir):
         raise ResumeError(f"no checkpoint (step-*.ckpt) in {ckpt_dir}: nothing to resume from; start the run again")
     try:
-        _, state = newest_readable_checkpoint(ckpt_dir)
+        checked, state = newest_readable_checkpoint(ckpt_dir)
     except ValueError as err:
         raise ResumeError(str(err)) from None
     step = int(state["step"])
+    end = total
     del state
-    if step >= total - 1:
-        print(f"casa train: {run_dir} already finished (checkpoint step {step} of {total}): nothing to resume")
+    if step >= end - 1:
+        print(f"casa train: {run_dir} already finished (checkpoint step {step}, the run's last step {end - 1}): "
+              "nothing to resume")
         return 0
     data = Path(config.pipeline.datamanager.data or config.pipeline.datamanager.dataparser.data)
     if not (data / "meta_data.json").is_file():
         raise ResumeError(f"the run's dataset {data} is not there (relative paths are read from the current folder): "
                           "run --resume from the folder the run was started in")
-    config.load_dir = ckpt_dir
-    config.load_step = None  # the trainer takes the newest readable checkpoint
-    print(f"casa train: resuming {run_dir} from step {step} to its end (step {total - 1}); tau and the learning "
+    # exactly the file checked above, through casa's trainer (the run folder's reader admits no other trainer),
+    # which reads it weights-only whatever TORCH_FORCE_NO_WEIGHTS_ONLY_LOAD says
+    config.load_dir, config.load_step, config.load_checkpoint = None, None, checked
+    print(f"casa train: resuming {run_dir} from step {step} to its end (step {end - 1}); tau and the learning "
           f"rate continue the schedule of {total} steps", flush=True)
     _set_random_seed(config.machine.seed)
     trainer = config.setup(local_rank=0, world_size=1)
     trainer.setup()  # builds the model (tau against T), loads the checkpoint (optimisers, LR schedulers)
-    remaining = total - trainer._start_step
+    remaining = end - trainer._start_step
     # the host's loop runs config.max_num_iterations steps from the loaded one: only the steps left.
     # Everything that measures progress (tau, the LR schedule) was set up with T above.
     config.max_num_iterations = remaining

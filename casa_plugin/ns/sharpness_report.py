@@ -52,7 +52,7 @@ def sharpness_report(config_path: Path, output: Path, resolution: int = 256, dev
 
     from casa_plugin.ns.extraction import extract_run_mesh
     from casa_plugin.geometry.coordinate_frames import apply_transform
-    from casa_plugin.ns.checkpoint import load_run
+    from casa_plugin.ns.run_reader import load_run
 
     run = load_run(config_path, device=device)
     mesh = extract_run_mesh(run, resolution, frame="field", verbose=False)

@@ -190,6 +190,52 @@ class CasaTrainer(Trainer):
                                      f"{bad[0]}) while every loss term was finite ({losses}); the optimiser step was "
                                      f"not taken ({self._last_checkpoint_text()}). Lower the learning rate")
 
+    def eval_iteration(self, step: int) -> None:
+        """nerfstudio's evaluation (a batch of eval rays, one eval image, all eval images), drawing from its own
+        random streams: torch's CPU generator (and CUDA's, where it is in use), numpy's global and Python's
+        ``random`` are saved before it, seeded from (the run's seed, the rank, the step) so that an evaluation
+        is reproducible, and restored after it, also when it raises. The training therefore draws the same
+        numbers (pixels, images, samples) with evaluation on or off, and ends with the same parameters."""
+        config = self.config
+        if not any(size and step % size == 0 and step != 0
+                   for size in (config.steps_per_eval_batch, config.steps_per_eval_image,
+                                config.steps_per_eval_all_images)):
+            super().eval_iteration(step)  # no evaluation at this step (nerfstudio's step_check): nothing to draw
+            return
+        with self._evaluation_rng(step):
+            super().eval_iteration(step)
+
+    def _evaluation_rng(self, step: int):
+        """Context: the random streams of the evaluation at ``step`` (see :meth:`eval_iteration`)."""
+        import contextlib
+        import hashlib
+        import random
+
+        import numpy as np
+
+        seed_text = f"casa-eval:{self.config.machine.seed}:{getattr(self, 'local_rank', 0)}:{step}"
+        seed = int.from_bytes(hashlib.sha256(seed_text.encode()).digest()[:4], "little")  # numpy takes < 2**32
+        cuda = (list(range(torch.cuda.device_count()))
+                if torch.cuda.is_available() and torch.cuda.is_initialized() else [])
+
+        @contextlib.contextmanager
+        def streams():
+            python_state, numpy_state = random.getstate(), np.random.get_state()
+            try:
+                with torch.random.fork_rng(devices=cuda):  # restores torch's CPU (and these CUDA) generators
+                    torch.default_generator.manual_seed(seed)
+                    for device in cuda:
+                        with torch.cuda.device(device):
+                            torch.cuda.manual_seed(seed)
+                    random.seed(seed)
+                    np.random.seed(seed)
+                    yield
+            finally:
+                random.setstate(python_state)
+                np.random.set_state(numpy_state)
+
+        return streams()
+
     # ------------------------------------------------------------------ checkpoints
     @check_main_thread
     def save_checkpoint(self, step: int) -> None:
@@ -221,11 +267,15 @@ class CasaTrainer(Trainer):
             free = shutil.disk_usage(self.checkpoint_dir).free
             files = checkpoint_files(self.checkpoint_dir)
             need = files[0][1].stat().st_size if files else None
+            what = (f"no space left on the device for the checkpoint of step {step} in {self.checkpoint_dir} "
+                    f"({free / 2**20:.0f} MB free" + (f", a checkpoint needs about {need / 2**20:.0f} MB" if need
+                                                      else "") + "); nothing partial was left, ")
+            if not files:  # no checkpoint was kept: a resume would have nothing to start from
+                raise CheckpointWriteError(
+                    what + "and no checkpoint was written before, so there is nothing to resume: free space and "
+                    "start the training again (the same casa train / ns-train command)") from None
             raise CheckpointWriteError(
-                f"no space left on the device for the checkpoint of step {step} in {self.checkpoint_dir} "
-                f"({free / 2**20:.0f} MB free" + (f", a checkpoint needs about {need / 2**20:.0f} MB" if need else "")
-                + "); nothing partial was left, " + self._last_checkpoint_text()
-                + "; free space and continue with `casa train --resume "
+                what + self._last_checkpoint_text() + "; free space and continue with `casa train --resume "
                 + f"{shlex.quote(str(getattr(self, 'base_dir', self.checkpoint_dir.parent)))}`") from None
         if self.config.save_only_latest_checkpoint:
             for f in self.checkpoint_dir.glob("*.ckpt"):

@@ -43,6 +43,8 @@ from typing import Dict, Tuple
 
 import numpy as np
 
+from .noise import smooth_field
+
 #: the kappa simulations (the first is the default)
 KAPPA_MODELS: Tuple[str, ...] = ("visible", "oracle")
 #: the quality levels of the visible model (the first is the default)
@@ -169,8 +171,6 @@ def visible_features(rgb: np.ndarray, ids: np.ndarray, depth_m: np.ndarray, cos_
 
 def visible_kappa(features: Dict[str, np.ndarray], quality: str, rng: np.random.Generator) -> np.ndarray:
     """The visible model (see the module docstring): (H, W) kappa from :func:`visible_features`."""
-    from .priors import smooth_field
-
     check("visible", quality)
     p, noise = VISIBLE_PARAMS, QUALITY_NOISE[quality]
     h, w = features["edge"].shape

@@ -57,6 +57,7 @@ import numpy as np
 from casa_plugin.core.scale_shift import affine_fit
 
 from . import kappa as kappa_sim
+from .noise import smooth_field
 from .cameras import Camera
 from .scene import Primitive
 
@@ -154,30 +155,6 @@ def prior_scene(prims: Sequence[Primitive], rng: np.random.Generator,
 
 
 # ------------------------------------------------------------------------- helpers
-def smooth_field(rng: np.random.Generator, height: int, width: int, rows: int, cols: int, channels: int = 1,
-                 unit: str = "maxabs") -> np.ndarray:
-    """Low-frequency random field (channels, H, W): bicubic upsampling of a rows x cols grid.
-
-    ``unit="maxabs"``: U(-1, 1) grid, each channel divided by its max |.| -> values in [-1, 1].
-    ``unit="std"``: N(0, 1) grid, each channel standardised to zero mean, unit std.
-    """
-    import cv2
-
-    out = np.empty((channels, height, width))
-    for c in range(channels):
-        if unit == "maxabs":
-            grid = rng.uniform(-1.0, 1.0, (rows, cols))
-        else:
-            grid = rng.normal(0.0, 1.0, (rows, cols))
-        up = cv2.resize(grid, (width, height), interpolation=cv2.INTER_CUBIC)
-        if unit == "maxabs":
-            up = up / max(float(np.max(np.abs(up))), 1e-12)
-        else:
-            up = (up - up.mean()) / max(float(up.std()), 1e-12)
-        out[c] = up
-    return out
-
-
 def _blur(img: np.ndarray, sigma: float) -> np.ndarray:
     import cv2
 

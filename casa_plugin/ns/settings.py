@@ -1,0 +1,155 @@
+"""The casa configs' own checks: a setting that makes no sense is refused where the config is built.
+
+Each casa config dataclass (``CaladtConfig``, ``SauaConfig``, the model's loss multipliers, the pixel
+sampler) has a ``problem()`` that returns ONE line naming the flag, the value and the allowed range, or
+None. Its ``__post_init__`` raises that line as a :class:`SettingsError`, so every way a config is built
+refuses it the same way before anything is written: ``ns-train casa-sdf`` (tyro builds the dataclasses
+while it parses the command line), ``casa train``, ``casa ablate``'s rows and ``casa demo`` (the same
+parse), and code that builds a config in Python. A config read back from a run folder's ``config.yml``
+is built without ``__post_init__``; :func:`config_problem` walks it and the run-folder reader refuses it.
+
+Under ``ns-train`` a :class:`SettingsError` is printed as one line (``install_one_line_errors``), not a
+traceback. Standard library only.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import sys
+from typing import Iterator, Optional
+
+#: how each config's flags are spelled on the command line (the dotted path of its field in TrainerConfig)
+FLAG_PREFIX = {
+    "CaladtConfig": "--pipeline.model.caladt.",
+    "SauaConfig": "--pipeline.model.saua.",
+    "model": "--pipeline.model.",
+    "SingleImagePixelSamplerConfig": "--pipeline.datamanager.pixel-sampler.",
+}
+
+
+class SettingsError(Exception):
+    """A setting outside its allowed range; the message is one line naming the flag and the range.
+
+    Not a ValueError on purpose: tyro renders a ValueError from ``__post_init__`` as a framed usage box; this one
+    reaches casa's commands (one line, exit status 2) and, under ``ns-train``, :func:`install_one_line_errors`."""
+
+
+def flag(config_kind: str, name: str) -> str:
+    """The command-line spelling of a config field: ``flag('SauaConfig', 'lambda_base')`` ->
+    ``--pipeline.model.saua.lambda-base``."""
+    return FLAG_PREFIX[config_kind] + name.replace("_", "-")
+
+
+def _is_number(value) -> bool:
+    return isinstance(value, (int, float)) and not isinstance(value, bool)
+
+
+def number_problem(value, name: str, low: Optional[float] = None, high: Optional[float] = None,
+                   low_open: bool = False, high_open: bool = False, why: str = "") -> Optional[str]:
+    """One line when ``value`` is not a finite number in the interval (``low``, ``high``; open or closed ends);
+    ``name`` is the flag. None when it is."""
+    lo = "" if low is None else ("(" if low_open else "[") + f"{low:g}"
+    hi = "" if high is None else f"{high:g}" + (")" if high_open else "]")
+    if low is not None and high is not None:
+        allowed = f"a finite number in {lo}, {hi}"
+    elif low is not None:
+        allowed = f"a finite number {'>' if low_open else '>='} {low:g}"
+    elif high is not None:
+        allowed = f"a finite number {'<' if high_open else '<='} {high:g}"
+    else:
+        allowed = "a finite number"
+    ok = _is_number(value) and math.isfinite(value)
+    if ok and low is not None:
+        ok = value > low if low_open else value >= low
+    if ok and high is not None:
+        ok = value < high if high_open else value <= high
+    if ok:
+        return None
+    return f"{name} must be {allowed} (got {value!r})" + (f": {why}" if why else "")
+
+
+def integer_problem(value, name: str, low: int, why: str = "") -> Optional[str]:
+    """One line when ``value`` is not an integer >= ``low``."""
+    if isinstance(value, int) and not isinstance(value, bool) and value >= low:
+        return None
+    return f"{name} must be an integer >= {low} (got {value!r})" + (f": {why}" if why else "")
+
+
+def first_problem(*problems: Optional[str]) -> Optional[str]:
+    """The first of several checks that found something."""
+    return next((p for p in problems if p), None)
+
+
+def refuse_problem(config) -> None:
+    """``__post_init__``'s check: raise the config's ``problem()`` as a SettingsError."""
+    problem = config.problem()
+    if problem:
+        raise SettingsError(problem)
+
+
+def _configs(value, seen=None) -> Iterator[object]:
+    """Every dataclass instance inside ``value`` (a TrainerConfig read from a run folder, say)."""
+    seen = set() if seen is None else seen
+    if id(value) in seen:
+        return
+    seen.add(id(value))
+    if dataclasses.is_dataclass(value) and not isinstance(value, type):
+        yield value
+        for f in dataclasses.fields(value):
+            yield from _configs(getattr(value, f.name, None), seen)
+    elif isinstance(value, dict):
+        for item in value.values():
+            yield from _configs(item, seen)
+    elif isinstance(value, (list, tuple)):
+        for item in value:
+            yield from _configs(item, seen)
+
+
+def config_problem(config) -> Optional[str]:
+    """The first problem of any casa config inside ``config`` (which was built without ``__post_init__``)."""
+    for part in _configs(config):
+        check = getattr(type(part), "problem", None)
+        if callable(check):
+            try:
+                problem = check(part)
+            except (AttributeError, TypeError) as err:  # a field missing or of the wrong type in a read config
+                return f"{type(part).__name__}: a setting is missing or of the wrong type ({err})"
+            if problem:
+                return problem
+    return None
+
+
+def install_one_line_errors() -> None:
+    """Print an uncaught :class:`SettingsError` as one line (``ns-train: error: ...``), not a traceback.
+
+    nerfstudio's ``ns-train`` builds the config inside its own entry point, where casa cannot catch the
+    error; this hook (set once, when nerfstudio loads the casa methods) formats only this exception type
+    and hands every other one to the hook that was there before."""
+    previous = sys.excepthook
+    if getattr(previous, "_casa_settings_hook", False):
+        return
+
+    def hook(kind, value, traceback):
+        if isinstance(value, SettingsError):
+            import os
+
+            from casa_plugin.exit_codes import REFUSED
+
+            print(f"{_program()}: error: {value}", file=sys.stderr, flush=True)
+            sys.stdout.flush()
+            os._exit(REFUSED)  # the refusal's status; the config is refused before anything is written
+        previous(kind, value, traceback)
+
+    hook._casa_settings_hook = True  # type: ignore[attr-defined]
+    sys.excepthook = hook
+
+
+def _program() -> str:
+    import os
+
+    return os.path.basename(sys.argv[0]) if sys.argv and sys.argv[0] else "casa"
+
+
+__all__ = ["FLAG_PREFIX", "SettingsError", "config_problem", "first_problem", "flag", "install_one_line_errors",
+           "integer_problem", "number_problem", "refuse_problem"]
