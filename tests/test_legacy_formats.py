@@ -68,13 +68,15 @@ def test_legacy_run_loads_every_parameter(legacy):
 
     run = load_run(legacy / "run" / "config.yml", device="cpu")
     assert run.step == 1 and run.max_num_iterations == 2
-    from casa_plugin.ns.pipeline import TOTAL_STEPS_KEY
+    from casa_plugin.ns.pipeline import START_STEP_KEY, TOTAL_STEPS_KEY
 
     saved = torch.load(run.checkpoint, map_location="cpu", weights_only=True)["pipeline"]
     now = run.pipeline.state_dict()
-    # a checkpoint written today carries the run's total steps (tau's denominator); the legacy one does not, and
-    # casa's loader takes it from the config
+    # a checkpoint written today carries the run's total steps (tau's denominator) and the step tau counts from;
+    # the legacy one does not, and casa's loader takes the total from the config and counts from 0, as it trained
     assert int(now.pop(TOTAL_STEPS_KEY)) == 2 and TOTAL_STEPS_KEY not in saved
+    assert int(now.pop(START_STEP_KEY)) == 0 and START_STEP_KEY not in saved
+    assert run.pipeline.model.training_progress.tau == 0.5  # step 1 of 2
     # nerfstudio loads non-strictly after a strict failure: the names must match exactly here
     assert sorted(now) == sorted(saved)
     for key, value in saved.items():

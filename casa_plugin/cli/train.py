@@ -90,10 +90,11 @@ def run(args) -> int:
         try:
             validate_training_data(load_run_config(args.resume))
             with own_run_folder(args.resume, resume=True):
-                resume_run(args.resume)
+                trained = resume_run(args.resume)
         except (CheckpointError, RunFolderTaken) as err:
             raise CasaError(str(err)) from None
-        print(f"casa train: config written to {args.resume / 'config.yml'}", flush=True)
+        if trained:
+            print(f"casa train: trained {trained} more step(s) in {args.resume}", flush=True)
         return 0
     if args.recipe not in available_recipes():
         raise CasaError(f"unknown recipe '{args.recipe}'; available: {', '.join(available_recipes())}")

@@ -198,6 +198,14 @@ class CasaSDFModel(CasaMonoSDFModel):
             self.set_total_steps(trainer.config.max_num_iterations)
         base_dir = getattr(trainer, "base_dir", None)
         self.run_dir = Path(base_dir) if base_dir is not None else None
+        if trainer is not None:
+            for line in mechanisms_off(self.config):
+                print(f"casa-sdf: {line}", flush=True)
+            progress = self.training_progress
+            if progress.start_step > 0 and progress.total_steps is not None:
+                print(f"casa-sdf: CASA starts at step {progress.start_step} of a run trained that far without it: "
+                      f"tau runs over the next {progress.total_steps} steps (steps {progress.start_step} to "
+                      f"{progress.end_step - 1})", flush=True)
         pipeline = training_callback_attributes.pipeline
         if self.prior_mass_record is None:  # the pipeline's setup had no maps: now they are required
             self.setup_saua(getattr(pipeline, "datamanager", None), required=True)
@@ -338,7 +346,8 @@ class CasaSDFModel(CasaMonoSDFModel):
 
     def _write_xi_statistics(self, step: int) -> None:
         """RUN_DIR/caladt_xi.json: the mean near-surface xi so far (every 100 steps and at the last step)."""
-        last = self.total_steps is not None and step + 1 >= self.total_steps
+        end = self.training_progress.end_step
+        last = end is not None and step + 1 >= end
         if (step + 1) % 100 == 0 or last:
             record = dict(self.field.xi_statistics(), step=int(step), signal=self.config.caladt.signal)
             self._write_run_json(CALADT_XI_FILE, record)

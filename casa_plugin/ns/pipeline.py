@@ -21,6 +21,13 @@ learns the run's number of steps and tau stays 0 (CALADT's gate closed: another 
 trained). The pipeline's state therefore carries the run's total steps (``TOTAL_STEPS_KEY``, written
 by :meth:`state_dict`), and :meth:`load_pipeline`, which every loader calls with the checkpoint's
 step, sets the total before the host restores the step: tau = step / total, as in training.
+
+**CASA turned on in a trained run.** The state also carries the step tau counts from
+(``START_STEP_KEY``, :class:`~casa_plugin.ns.progress.TrainingProgress`); a casa-sdf checkpoint of
+before the start step was kept counts from 0, as it was trained. A new training from a checkpoint
+without casa's progress (a casa-monosdf run, whose model has no curriculum) starts the curriculum
+at its first step: casa's trainer decides that (:meth:`~casa_plugin.ns.trainer.CasaTrainer._load_checkpoint`),
+because only it knows whether a load starts a new run or continues one.
 """
 
 from __future__ import annotations
@@ -42,6 +49,8 @@ def _is_cuda(device) -> bool:
 
 #: pipeline-state entry (beside the model's parameters) with the run's max_num_iterations: tau's denominator
 TOTAL_STEPS_KEY = "_casa_total_steps"
+#: pipeline-state entry with the step tau counts from (the step CASA was turned on)
+START_STEP_KEY = "_casa_start_step"
 
 
 class CasaPipeline(VanillaPipeline):
@@ -69,17 +78,32 @@ class CasaPipeline(VanillaPipeline):
         total = getattr(self.model, "total_steps", None)
         if total is not None and not args and not kwargs.get("destination"):
             state[TOTAL_STEPS_KEY] = torch.tensor(int(total), dtype=torch.int64)
+            state[START_STEP_KEY] = torch.tensor(int(self.model.training_progress.start_step), dtype=torch.int64)
         return state
 
     def load_pipeline(self, loaded_state: Dict[str, Any], step: int) -> None:
         """The host's loading, after setting the model's total steps from the checkpoint (then tau = step / total
         for nerfstudio's eval_setup, casa's loader, a resumed run and every DDP rank alike)."""
         loaded_state = dict(loaded_state)
-        total = None
-        for key in (TOTAL_STEPS_KEY, "module." + TOTAL_STEPS_KEY):
-            value = loaded_state.pop(key, None)
-            total = value if value is not None else total
-        if total is not None and hasattr(self.model, "set_total_steps"):
-            self.model.set_total_steps(int(total))
+        total, start = (_pop_entry(loaded_state, key) for key in (TOTAL_STEPS_KEY, START_STEP_KEY))
+        progress = getattr(self.model, "training_progress", None)
+        if progress is not None:
+            if total is not None:
+                self.model.set_total_steps(int(total))
+            progress.set_start_step(int(start) if start is not None else 0)
         super().load_pipeline(loaded_state, step)
+
+
+def has_casa_progress(pipeline_state: Dict[str, Any]) -> bool:
+    """Whether a checkpoint's pipeline state carries casa's training progress (a casa-sdf run's)."""
+    return TOTAL_STEPS_KEY in pipeline_state or "module." + TOTAL_STEPS_KEY in pipeline_state
+
+
+def _pop_entry(state: Dict[str, Any], key: str):
+    """Remove ``key`` (or its DDP-prefixed ``module.key``) from a pipeline state; its value, or None."""
+    found = None
+    for name in (key, "module." + key):
+        value = state.pop(name, None)
+        found = value if value is not None else found
+    return found
 

@@ -9,7 +9,8 @@ with the checkpoint, runs past its end.
 ``resume_run`` continues the same run instead: it reads the run's own ``config.yml`` (T, the
 data, every flag), finds the newest readable checkpoint k of its ``nerfstudio_models/`` and loads
 exactly that file, weights-only, through casa's trainer (``casa_plugin.ns.trainer``), and trains steps
-k + 1 ... T - 1 in the same folder.
+k + 1 ... E - 1 in the same folder, where E is the run's end recorded in its checkpoints (``RUN_END_KEY``:
+T for a run trained from scratch, S + T for one started from another run's checkpoint at step S - 1).
 tau is measured against T (the model takes T from the config at setup) and the learning rate
 continues the restored schedule (its max steps are T's), so both equal those of an
 uninterrupted run at every step. The random streams are seeded anew (from the config's seed), so
@@ -35,6 +36,7 @@ def resume_run(run_dir: Path) -> int:
 
     from casa_plugin.ns.checkpoint import checkpoint_files, newest_readable_checkpoint
     from casa_plugin.ns.run_reader import load_run_config
+    from casa_plugin.ns.trainer import RUN_END_KEY
 
     run_dir = Path(run_dir)
     config = load_run_config(run_dir)
@@ -47,7 +49,7 @@ def resume_run(run_dir: Path) -> int:
     except ValueError as err:
         raise ResumeError(str(err)) from None
     step = int(state["step"])
-    end = total
+    end = int(state.get(RUN_END_KEY, total))  # a run started from another run's checkpoint ends after its own steps
     del state
     if step >= end - 1:
         print(f"casa train: {run_dir} already finished (checkpoint step {step}, the run's last step {end - 1}): "
@@ -64,7 +66,9 @@ def resume_run(run_dir: Path) -> int:
           f"rate continue the schedule of {total} steps", flush=True)
     _set_random_seed(config.machine.seed)
     trainer = config.setup(local_rank=0, world_size=1)
+    trainer.continues_run = True  # the checkpoint is this run's: its tau counts as it was trained
     trainer.setup()  # builds the model (tau against T), loads the checkpoint (optimisers, LR schedulers)
+    trainer.show_progress_to(end)  # the run's own end, recorded in its checkpoints
     remaining = end - trainer._start_step
     # the host's loop runs config.max_num_iterations steps from the loaded one: only the steps left.
     # Everything that measures progress (tau, the LR schedule) was set up with T above.

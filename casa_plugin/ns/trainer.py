@@ -43,7 +43,7 @@ import shutil
 import signal
 import sys
 from pathlib import Path
-from typing import Dict, cast
+from typing import Dict, Optional, cast
 
 import torch
 
@@ -56,6 +56,14 @@ from casa_plugin.ns.checkpoint import (checkpoint_files, diverged_message, load_
                                        non_finite_tensors, step_checkpoint)
 from casa_plugin.fileio import remove_stale_temporaries
 
+
+
+#: checkpoint entry (beside "step"): the step after the run's last one, what ``casa train --resume`` trains to
+RUN_END_KEY = "casa_run_end_step"
+
+
+class CheckpointMismatch(RuntimeError):
+    """A checkpoint whose parameters do not fit the model (another architecture); the message is one line."""
 
 
 class NonFiniteTrainingError(RuntimeError):
@@ -86,12 +94,24 @@ class CasaTrainer(Trainer):
 
         try:
             super().setup(test_mode=test_mode)
-        except (DataFormatError, UncertaintyCacheError) as err:
+        except (DataFormatError, UncertaintyCacheError, CheckpointMismatch) as err:
             _fail(err, exit_codes.REFUSED)
+        #: the step after the run's last: its first step (0, or the one after a loaded checkpoint's) + its steps;
+        #: ``casa train --resume`` sets it from the checkpoint (``RUN_END_KEY``) instead
+        self.run_end_step = self._start_step + int(self.config.max_num_iterations)
+        self.show_progress_to(self.run_end_step)
         removed = remove_stale_temporaries(self.checkpoint_dir)
         if removed:
             CONSOLE.print(f"casa: removed {len(removed)} partial checkpoint file(s) an interrupted write left "
                           f"({', '.join(p.name for p in removed)})")
+
+    def show_progress_to(self, end_step: int) -> None:
+        """nerfstudio's progress line (% done, ETA) measures the step against the run's end, not against its number
+        of steps: a run started from a checkpoint at step 300 would show 300 % at once."""
+        from nerfstudio.utils import writer
+
+        self.run_end_step = int(end_step)
+        writer.GLOBAL_BUFFER["max_iter"] = self.run_end_step
 
     def setup_optimizers(self):
         # the host's setup calls this right after building the pipeline, before the checkpoint and the
@@ -257,6 +277,8 @@ class CasaTrainer(Trainer):
             "scalers": self.grad_scaler.state_dict(),
         }
         state.update(self._model_extras())  # beside the pipeline's state: checkpoints load strictly into casa-monosdf
+        if getattr(self, "run_end_step", None) is not None:
+            state[RUN_END_KEY] = int(self.run_end_step)
         from casa_plugin.fileio import atomic_write
 
         try:
@@ -313,7 +335,15 @@ class CasaTrainer(Trainer):
         if bad:
             _fail(f"--load-dir: {diverged_message(path, bad)}", exit_codes.REFUSED)
         self._start_step = state["step"] + 1
-        self.pipeline.load_pipeline(state["pipeline"], state["step"])
+        try:
+            self.pipeline.load_pipeline(state["pipeline"], state["step"])
+        except RuntimeError as err:
+            found = mismatch_text(str(err))
+            if found is None:
+                raise
+            raise CheckpointMismatch(f"--load-dir/--load-checkpoint: {path} does not fit this model ({found}): it was "
+                                     f"trained with other architecture flags; {_flags_of_run(path)}") from None
+        self._start_curriculum_after(state)
         self.optimizers.load_optimizers(state["optimizers"])
         if "schedulers" in state and self.config.load_scheduler:
             self.optimizers.load_schedulers(state["schedulers"])
@@ -322,6 +352,18 @@ class CasaTrainer(Trainer):
         if hasattr(model, "restore_checkpoint_extras"):
             model.restore_checkpoint_extras(state)
         CONSOLE.print(f"Done loading Nerfstudio checkpoint from {path}")
+
+    #: set by ``casa train --resume`` before setup: the checkpoint continues this run (its tau as it was trained)
+    continues_run = False
+
+    def _start_curriculum_after(self, state: Dict) -> None:
+        """A new casa-sdf run from a checkpoint without casa's progress (a casa-monosdf run): CASA starts now, so
+        tau counts from the first step trained (:class:`~casa_plugin.ns.progress.TrainingProgress`)."""
+        from casa_plugin.ns.pipeline import has_casa_progress
+
+        progress = getattr(self._model(), "training_progress", None)
+        if progress is not None and not self.continues_run and not has_casa_progress(state["pipeline"]):
+            progress.set_start_step(int(state["step"]) + 1)
 
     def _model(self):
         """The model (the pipeline's ``model`` is the one unwrapped from DDP), or None for a bare module."""
@@ -333,8 +375,47 @@ class CasaTrainer(Trainer):
         return model.checkpoint_extras() if hasattr(model, "checkpoint_extras") else {}
 
 
+def mismatch_text(error: str) -> Optional[str]:
+    """The first problem of torch's ``load_state_dict`` error (one of many lines) as one phrase, and how many more
+    there are; None when ``error`` is not a state-dict mismatch."""
+    import re
+
+    if "Error(s) in loading state_dict" not in error:
+        return None
+    problems = []
+    for found in re.finditer(r"size mismatch for ([\w.]+): copying a param with shape torch\.Size\((\[[^\]]*\])\) from "
+                             r"checkpoint, the shape in current model is torch\.Size\((\[[^\]]*\])\)", error):
+        problems.append(f"{found.group(1)} is {found.group(2)} in the checkpoint, {found.group(3)} in this model")
+    for kind, what in (("Missing", "is not in the checkpoint"), ("Unexpected", "is not a parameter of this model")):
+        keys = re.search(kind + r' key\(s\) in state_dict: ((?:"[^"]+"(?:, )?)+)', error)
+        if keys:
+            problems += [f"{key} {what}" for key in re.findall(r'"([^"]+)"', keys.group(1))]
+    if not problems:
+        return None
+    more = len(problems) - 1
+    return problems[0] + (f"; {more} more mismatch{'es' if more > 1 else ''}" if more else "")
+
+
+def _flags_of_run(checkpoint: Path) -> str:
+    """How to train a model the checkpoint fits: its run's recorded command, when the run folder holds one."""
+    import json
+
+    run_dir = Path(checkpoint).resolve().parent.parent
+    try:
+        command = json.loads((run_dir / "casa_command.json").read_text()).get("command")
+    except (OSError, ValueError, AttributeError):
+        command = None
+    if command:
+        return (f"train with the architecture flags of the run it comes from (the recipe and the --pipeline.model."
+                f"sdf-field flags of its command: {command})")
+    return (f"train with the recipe and --pipeline.model.sdf-field flags it was trained with (its run's config.yml "
+            f"in {run_dir} records them)")
+
+
 class CheckpointWriteError(RuntimeError):
-    """A checkpoint could not be written (no space left); the message says what was kept."""
+    """A checkpoint could not be written (no space left); the message says what was kept, and whether
+    ``casa train --resume`` can continue (only when an earlier checkpoint was kept) or the training must start
+    again."""
 
 
 def _is_no_space(err: BaseException) -> bool:
