@@ -265,3 +265,27 @@ def test_a_lock_of_a_training_that_no_longer_runs_is_taken_over(trained_run, tmp
     assert code == 0, err[-2000:]
     assert f"casa train: taking over the lock of {run}" in out and "already finished" in out
     assert not (run / ".casa-train.lock").exists()
+
+
+def test_no_module_a_casa_run_is_built_from_unpickles_arrays():
+    """Every class a casa run's config.yml may name comes from a module whose np.load calls leave allow_pickle at
+    False (numpy's default): nerfstudio's MinimalDataParser, whose np.load(..., allow_pickle=True) would run a
+    shared train.npz's pickle, is not among them."""
+    import inspect
+    import re
+    import sys
+
+    from casa_plugin.ns.run_reader import run_classes
+
+    modules = {getattr(c, "__module__", None) for c in run_classes()[0]} - {None}
+    assert "casa_plugin.ns.data" in modules and "nerfstudio.data.dataparsers.minimal_dataparser" not in modules
+    unpickling = []
+    for name in sorted(modules):
+        module = sys.modules.get(name)
+        try:
+            source = inspect.getsource(module) if module is not None else ""
+        except (OSError, TypeError):  # a builtin or compiled module: no Python source to read
+            continue
+        if re.search(r"allow_pickle\s*=\s*True", source):
+            unpickling.append(name)
+    assert not unpickling, unpickling

@@ -71,3 +71,34 @@ def test_cpu_recipe_overrides():
     assert c.pipeline.model.sdf_field.grid_implementation == "torch"
     # extra flags after the recipe win
     assert config_for("cpu", ["--max-num-iterations", "7"]).max_num_iterations == 7
+
+
+@pytest.mark.parametrize("recipe, budget, expected", [
+    ("cpu", 300, dict(max_steps=300, warm_up_end=12, cos_anneal_end=120, save=120, eval_image=120, eval_batch=120)),
+    ("cpu", 10_000, dict(max_steps=10_000, warm_up_end=400, cos_anneal_end=4000, save=4000, eval_image=4000,
+                         eval_batch=4000)),
+    ("cpu", 2500, dict(max_steps=2500, warm_up_end=100, cos_anneal_end=1000, save=1000, eval_image=1000,
+                       eval_batch=1000)),
+    ("paper", 24_000, dict(max_steps=24_000, warm_up_end=500, cos_anneal_end=5000, save=1000, eval_image=500,
+                           eval_batch=500)),
+])
+def test_a_recipe_follows_the_step_budget(recipe, budget, expected):
+    """Everything a recipe derives from its step budget scales with --max-num-iterations."""
+    c = config_for(recipe, ["--max-num-iterations", str(budget)])
+    sched = c.optimizers["fields"]["scheduler"]
+    found = dict(max_steps=sched.max_steps, warm_up_end=sched.warm_up_end,
+                 cos_anneal_end=c.pipeline.model.cos_anneal_end, save=c.steps_per_save,
+                 eval_image=c.steps_per_eval_image, eval_batch=c.steps_per_eval_batch)
+    assert c.max_num_iterations == budget and found == expected
+
+
+def test_a_setting_given_explicitly_does_not_follow_the_budget():
+    from casa_plugin.experiments.recipes import follow_budget
+
+    c = config_for("cpu", ["--max-num-iterations", "300", "--steps-per-save", "50",
+                           "--pipeline.model.cos-anneal-end=7"])
+    assert (c.steps_per_save, c.pipeline.model.cos_anneal_end, c.optimizers["fields"]["scheduler"].max_steps) == (
+        50, 7, 300)
+    assert follow_budget("cpu", []) == [] and follow_budget("cpu", ["--max-num-iterations", "2500"]) == []
+    assert follow_budget("cpu", ["--max-num-iterations", "1"])[:2] == ["--optimizers.fields.scheduler.max-steps", "1"]
+    assert "--steps-per-save" in follow_budget("cpu", ["--max-num-iterations", "1"])

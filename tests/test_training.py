@@ -124,7 +124,8 @@ def test_switch_caladt_on_in_an_existing_baseline_run(tiny_dataset, tmp_path, no
     state = torch.load(full.get_base_dir() / "nerfstudio_models" / "step-000000009.ckpt", map_location="cpu",
                        weights_only=True)
     first = torch.load(ckpt_dir / "step-000000005.ckpt", map_location="cpu", weights_only=True)
-    # the same parameters; casa-sdf's checkpoint also records its total steps (tau's denominator)
-    from casa_plugin.ns.pipeline import TOTAL_STEPS_KEY
-    assert set(state["pipeline"]) - {TOTAL_STEPS_KEY} == set(first["pipeline"])
-    assert int(state["pipeline"][TOTAL_STEPS_KEY]) > 0
+    # the same parameters; casa-sdf's checkpoint also records its total steps (tau's denominator) and the step
+    # CASA was turned on (the first one trained from the baseline's checkpoint)
+    from casa_plugin.ns.pipeline import START_STEP_KEY, TOTAL_STEPS_KEY
+    assert set(state["pipeline"]) - {TOTAL_STEPS_KEY, START_STEP_KEY} == set(first["pipeline"])
+    assert int(state["pipeline"][TOTAL_STEPS_KEY]) == 4 and int(state["pipeline"][START_STEP_KEY]) == 6

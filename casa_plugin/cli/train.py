@@ -111,6 +111,13 @@ def run(args) -> int:
         extra = ["--pipeline.datamanager.dataparser.allow-external-paths", "True"] + extra
     argv = trainer_argv(args.method, args.recipe, args.data, args.output_dir, args.experiment_name,
                         args.timestamp, extra)
+    from casa_plugin.experiments.recipes import flag_value, follow_budget
+
+    derived = follow_budget(args.recipe, extra)
+    if derived:
+        print(f"casa train: the {args.recipe} recipe's settings that follow the step budget, for "
+              f"--max-num-iterations {flag_value(extra, '--max-num-iterations')}: {' '.join(derived)} (set one "
+              "after -- to choose it yourself)", flush=True)
     print(f"casa train: ns-train {args.method} {' '.join(argv)}", flush=True)
     from casa_plugin.ns.settings import SettingsError
 

@@ -47,6 +47,7 @@ from casa_plugin.experiments.ablation_report import (RESULT_STATES, REGIONS, out
 from casa_plugin.experiments.ablation_tables import XI_CONSTANT_FLAG, load_table, row_slug, selected_rows
 from casa_plugin.experiments.config_diff import COMMAND_FILE
 from casa_plugin.experiments.identity import run_identity, same_flag_set, task_identity
+from casa_plugin.experiments.recipes import follow_budget
 from casa_plugin.experiments.output_lock import LOCK_FILE, LockHeld, OutputLock  # noqa: F401 (importers)
 from casa_plugin.experiments.provenance import run_provenance
 from casa_plugin.experiments.stages import budget_flags
@@ -198,6 +199,7 @@ class RowRun:
         except RuntimeError as err:
             self.setup_error = str(err)
         self.flags += list(extra)
+        self.flags += follow_budget(recipe, self.flags)  # explicit: a row's flags say all it trains with
         self.train = _casa("train", "--method", row["method"], "--recipe", recipe, "--data", str(data),
                            "--output-dir", str(self.row_dir), "--experiment-name", "run", "--timestamp", "run", "--",
                            *self.flags)

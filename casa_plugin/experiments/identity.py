@@ -9,6 +9,7 @@ import shlex
 from pathlib import Path
 from typing import Dict, List, Optional, Sequence
 
+from casa_plugin.experiments.recipes import follow_budget
 from casa_plugin.experiments.stages import budget_flags
 
 #: ns-train flags that choose which checkpoints are kept, not what is optimised
@@ -66,6 +67,7 @@ def task_identity(row: Dict, seed: int, data: Path, recipe: str, iterations: Opt
     if iterations is not None:
         flags += [*budget_flags(iterations), "--steps-per-save", str(iterations)]
     flags += list(extra)
+    flags += follow_budget(recipe, flags)  # as RowRun adds them
     commands = [shlex.join(["casa", "train", "--method", row["method"], "--recipe", recipe, "--data", str(data)]),
                 shlex.join(["casa", "extract-mesh", "--resolution", str(resolution)])]
     return run_identity({"method": row["method"], "commands": commands, "flags": flags})

@@ -3,6 +3,11 @@
 A recipe is data, not a code path: ``configs/NAME.toml`` holds a ``description`` and a
 ``[flags]`` table mapping ``ns-train`` option names (without the leading ``--``) to values.
 ``recipe_flags("cpu")`` turns it into an argv list for ``ns-train``.
+
+Its ``[follows-budget]`` table lists the settings that follow the step budget (the LR schedule's end
+and warm-up, the NeuS cos-anneal end, the save and evaluation cadence) with their values at the
+recipe's own ``steps``: a run given another ``--max-num-iterations N`` gets each of them scaled by
+N / steps (:func:`follow_budget`), unless it sets that flag itself.
 """
 
 from __future__ import annotations
@@ -10,7 +15,7 @@ from __future__ import annotations
 import tomllib
 from importlib import resources
 from pathlib import Path
-from typing import Dict, List
+from typing import Dict, List, Optional, Sequence
 
 
 def recipes_dir() -> Path:
@@ -51,3 +56,42 @@ def flags_to_argv(flags: Dict) -> List[str]:
 def recipe_flags(name: str) -> List[str]:
     """``["--max-num-iterations", "3000", ...]`` for recipe ``name``."""
     return flags_to_argv(load_recipe(name)["flags"])
+
+
+#: the recipe table of the settings that follow ``--max-num-iterations`` (and its ``steps`` entry)
+BUDGET_TABLE = "follows-budget"
+
+
+def flag_value(argv: Sequence[str], flag: str) -> Optional[str]:
+    """The value of the last ``flag VALUE`` (or ``flag=VALUE``) in ``argv``, as ns-train takes the last one."""
+    found = None
+    for i, token in enumerate(argv):
+        if token == flag and i + 1 < len(argv):
+            found = argv[i + 1]
+        elif token.startswith(flag + "="):
+            found = token.split("=", 1)[1]
+    return found
+
+
+def follow_budget(name: str, given: Sequence[str]) -> List[str]:
+    """The recipe's settings that follow the step budget, as ns-train flags, for a run whose flags ``given`` set
+    ``--max-num-iterations N``: each ``[follows-budget]`` value x N / ``steps`` (rounded, at least 1), for the
+    flags ``given`` does not set. Empty when ``given`` sets no budget, the recipe's own, or the recipe has no
+    such table."""
+    table = dict(load_recipe(name).get(BUDGET_TABLE) or {})
+    steps = table.pop("steps", None)
+    budget = flag_value(given, "--max-num-iterations")
+    if not table or steps is None or budget is None:
+        return []
+    try:
+        budget_steps = int(budget)
+    except ValueError:
+        return []  # not a number: ns-train's parser names it
+    if budget_steps == int(steps) or budget_steps < 1:
+        return []
+    flags: List[str] = []
+    for key, value in table.items():
+        if f"--{key}" in given or any(token.startswith(f"--{key}=") for token in given):
+            continue
+        flags += [f"--{key}", str(max(1, round(int(value) * budget_steps / int(steps))))]
+    return flags

@@ -24,11 +24,12 @@ def budget_flags(iterations: int) -> List[str]:
 def trainer_argv(method: str, recipe: str, data: Optional[Path], output_dir: Path,
                  experiment_name: Optional[str], timestamp: str, extra: List[str]) -> List[str]:
     """The ns-train argument list (without the method name) that ``casa train`` runs: the recipe's
-    flags, the dataset, the output folder, ``--vis tensorboard`` unless ``extra`` names a viewer,
-    then ``extra`` (which overrides the recipe)."""
-    from casa_plugin.experiments.recipes import recipe_flags
+    flags, its settings that follow the budget ``extra`` sets (:func:`~.recipes.follow_budget`), the
+    dataset, the output folder, ``--vis tensorboard`` unless ``extra`` names a viewer, then ``extra``
+    (which overrides the recipe)."""
+    from casa_plugin.experiments.recipes import follow_budget, recipe_flags
 
-    argv = recipe_flags(recipe)
+    argv = recipe_flags(recipe) + follow_budget(recipe, extra)
     if data is not None:
         argv += ["--pipeline.datamanager.data", str(data)]  # what ns-train's --data alias sets
         argv += ["--experiment-name", experiment_name or Path(data).resolve().name]
