@@ -118,7 +118,7 @@ def test_the_rows_on_top_of_monosdf_and_the_literal_reading():
                "pipeline.model.mono-depth-loss-mult": 0.005}
     for name in ("+SAUA (paper-literal)", "Full (paper-literal)"):
         f = rows[name]["flags"]
-        assert {k: f[k] for k in literal} == literal and "pipeline.model.saua.lambda-base" not in f, name
+        assert {k: f[k] for k in literal} == literal and f["pipeline.model.saua.lambda-base"] == 0.1, name
     # their reference is casa-monosdf with the same loss forms and weights
     reference = rows["MonoSDF (uniform, paper losses)"]
     assert reference["method"] == "casa-monosdf"

@@ -110,6 +110,7 @@ def test_saua_weights_are_eq_saua_of_the_cached_maps(tiny_with_caches, tmp_path)
     from casa_plugin.core.saua import prior_weight
 
     full = harness("casa-sdf", tiny_with_caches, tmp_path, ["--pipeline.model.saua.schedule", "annealing",
+                                                            "--pipeline.model.saua.lambda-base", "0.1",
                                                             "--pipeline.model.caladt.lambda-h", "0.0"])
     model = full.pipeline.model
     seed_everything(3)
@@ -178,6 +179,26 @@ def test_angmf_signal_uses_u_sem(tiny_with_caches, tmp_path):
     torch.testing.assert_close(outputs["psi"].reshape(-1)[seen], (1.0 + u_sem**2)[seen], rtol=1e-4, atol=1e-4)
 
 
+def test_the_default_trains_the_annealing_at_monosdfs_prior_mass(tiny_with_caches, tmp_path):
+    """Plain casa-sdf: the paper's annealing with lambda_base matched to the uniform schedule (MonoSDF, M = 1), not
+    the paper's 0.1 under the mean reduction (a few per cent of MonoSDF's mass)."""
+    from casa_plugin.core.saua import prior_mass
+    from casa_plugin.ns.casa_sdf import prior_weighting
+
+    full = harness("casa-sdf", tiny_with_caches, tmp_path, ["--pipeline.model.saua.schedule", "annealing"])  # default
+    model = full.pipeline.model
+    assert (model.config.saua.schedule, model.config.saua.lambda_base, model.config.saua.matched_to) == (
+        "annealing", "matched", "uniform")
+    assert model.prior_mass_record["prior_mass"] == pytest.approx(1.0, rel=1e-9)
+    maps = full.pipeline.datamanager.train_maps()
+    u_total = torch.maximum(maps["u_sem"], maps["u_photo"])
+    assert prior_mass(u_total, "annealing", lambda_base=0.1) < 0.1  # what the paper's 0.1 would have been
+    assert prior_weighting(model.config) == (
+        "SAUA: annealing prior weights, lambda-base matched to the uniform schedule's prior mass (MonoSDF's: the "
+        "default); the study's recommendation where MonoSDF's mesh is already complete: CALADT on uniform priors "
+        "(--pipeline.model.saua.schedule uniform --pipeline.model.caladt.lambda-h 1.0)")
+
+
 def test_lambda_base_matched_equates_the_baselines_prior_mass(tiny_with_caches, tmp_path):
     import json
 
@@ -185,6 +206,7 @@ def test_lambda_base_matched_equates_the_baselines_prior_mass(tiny_with_caches, 
 
     full = harness("casa-sdf", tiny_with_caches, tmp_path, ["--pipeline.model.saua.schedule", "annealing",
                                                             "--pipeline.model.saua.lambda-base", "matched",
+                                                            "--pipeline.model.saua.matched-to", "static-threshold",
                                                             "--pipeline.model.caladt.lambda-h", "0.0"])
     model = full.pipeline.model
     maps = full.pipeline.datamanager.train_maps()
@@ -212,6 +234,7 @@ def test_lambda_base_matched_equates_the_baselines_prior_mass(tiny_with_caches, 
     assert on_disk["lambda_base"] == pytest.approx(model.lambda_base)
     # the paper's lambda_base: about 2 % of the baseline's mass on these maps (much less than 1)
     paper = harness("casa-sdf", tiny_with_caches, tmp_path, ["--pipeline.model.saua.schedule", "annealing",
+                                                             "--pipeline.model.saua.lambda-base", "0.1",
                                                              "--pipeline.model.caladt.lambda-h", "0.0"])
     assert paper.pipeline.model.prior_mass_record["relative_to_baseline"] < 0.1
 
@@ -274,7 +297,11 @@ def test_angmf_signal_renders_eval_images_after_the_gate_opens(tiny_with_caches,
 
     attach_camera_maps(camera, {"u_sem": torch.full((h, w), 0.8), "u_photo": torch.full((h, w), 0.2)})
     with_map = model.get_outputs_for_camera(camera)
-    without = model.get_outputs_for_camera(run.pipeline.datamanager.eval_dataset.cameras[0:1])
+    import copy
+
+    novel = copy.deepcopy(run.pipeline.datamanager.eval_dataset.cameras[0:1])
+    novel.camera_to_worlds[..., 0, 3] += 0.05  # not a training camera: no map (the cache is loaded for renders)
+    without = model.get_outputs_for_camera(novel)
     inv_s = float(model.field.deviation_network.get_variance())
     assert float(with_map["sharpness"].max()) > inv_s * 1.5  # Psi = 1 + 0.8^2 near the surface
     assert float(without["sharpness"].max()) <= inv_s * (1 + 1e-4)  # no map: xi = 0, the global sharpness
@@ -331,7 +358,7 @@ def test_schedules_against_a_hand_written_loss(tiny_with_caches, tmp_path, sched
     batch's one image) written out here."""
     full = harness("casa-sdf", tiny_with_caches, tmp_path, PAPER_FORMS + [
         "--pipeline.model.saua.schedule", schedule, "--pipeline.model.caladt.lambda-h", "0.0",
-        "--pipeline.model.saua.reduction", reduction,
+        "--pipeline.model.saua.reduction", reduction, "--pipeline.model.saua.lambda-base", "0.1",
         "--pipeline.model.mono-normal-loss-mult", "0.7", "--pipeline.model.mono-depth-loss-mult", "0.3"])
     model = full.pipeline.model
     model.update_to_step(40)

@@ -147,7 +147,7 @@ def main(data_dir, out_dir, probe_dir, steps, world_size):
              "--pipeline.datamanager.eval-num-rays-per-batch", "64",
              "--pipeline.model.num-samples", "16", "--pipeline.model.num-samples-importance", "16",
              "--pipeline.datamanager.uncertainty", "on",
-             "--pipeline.model.saua.schedule", "annealing",
+             "--pipeline.model.saua.schedule", "annealing", "--pipeline.model.saua.lambda-base", "0.1",
              # uncertainty-guided rays (its unbiased form) under multi-process training
              "--pipeline.datamanager.pixel-sampler.guide", "uncertainty",
              "--pipeline.datamanager.pixel-sampler.importance-weights", "True"]

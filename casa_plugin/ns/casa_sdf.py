@@ -46,14 +46,15 @@ class SauaConfig:
     (1 - U_total)^release-power exp(-eta tau / (1 - U_total + eps)): low from tau = 0 where U_total is high."""
     sources: Source = SOURCES[0]
     """Uncertainty sources (the paper's sources table): U_total = max(U_sem, U_photo) ('both'), U_sem or U_photo."""
-    lambda_base: Union[float, Literal["matched"]] = LAMBDA_BASE
-    """lambda_base, initial prior strength of the annealing schedule (paper: 0.1). 'matched' (ours): set once at
+    lambda_base: Union[float, Literal["matched"]] = "matched"
+    """lambda_base, initial prior strength of the annealing schedule (paper: 0.1; with the mean reduction that is a
+    prior mass of a few per cent of MonoSDF's, so it is not the default). 'matched' (ours, the default): set once at
     setup from the cached maps so that the run's time-averaged prior mass M (mean of w_prior over training pixels
     and tau, in per-ray-mean units) equals the M of the schedule named by ``matched-to`` on this dataset. M and
     lambda_base go to saua_mass.json."""
-    matched_to: Literal["static-threshold", "uniform"] = "static-threshold"
-    """The reference of lambda-base 'matched': the static-threshold baseline's M (the paper's description of its
-    MonoSDF baseline) or the uniform schedule's M = 1 (MonoSDF as published and as users run it)."""
+    matched_to: Literal["static-threshold", "uniform"] = "uniform"
+    """The reference of lambda-base 'matched': the uniform schedule's M = 1 (MonoSDF as published and as users run
+    it; the default) or the static-threshold baseline's M (the paper's description of its MonoSDF baseline)."""
     reduction: Literal["mean", "sum"] = "mean"
     """How the weighted per-ray prior losses of a batch are reduced: 'mean' over the rays (MonoSDF, nerfstudio;
     our default, a deviation from the paper's text) or 'sum' (the paper's objective, sum over r in R: the weight of
@@ -129,6 +130,24 @@ def field_units_per_metre(metadata: dict) -> float:
     return float(metadata.get("depth_scale_to_field", 1.0)) / metres_per_data_unit
 
 
+#: the study's recommendation (README, "What to use depends on your room"), named where training starts
+RECOMMENDATION = ("the study's recommendation where MonoSDF's mesh is already complete: CALADT on uniform priors "
+                  "(--pipeline.model.saua.schedule uniform --pipeline.model.caladt.lambda-h 1.0)")
+
+
+def prior_weighting(config: "CasaSDFModelConfig") -> str:
+    """One line for the training's log: the SAUA weighting these settings train, and the study's recommendation."""
+    saua = config.saua
+    if saua.schedule == "uniform":
+        return f"SAUA: uniform prior weights (MonoSDF's); {RECOMMENDATION}"
+    if saua.lambda_base == "matched":
+        strength = (f"lambda-base matched to the {saua.matched_to} schedule's prior mass"
+                    + (" (MonoSDF's: the default)" if saua.matched_to == "uniform" else ""))
+    else:
+        strength = f"lambda-base {saua.lambda_base:g} ({saua.reduction} over the rays)"
+    return f"SAUA: {saua.schedule} prior weights, {strength}; {RECOMMENDATION}"
+
+
 def mechanisms_off(config: "CasaSDFModelConfig") -> List[str]:
     """The mechanisms these settings turn off, each in the documented way, as lines for the training's log."""
     lines = []
@@ -199,6 +218,7 @@ class CasaSDFModel(CasaMonoSDFModel):
         base_dir = getattr(trainer, "base_dir", None)
         self.run_dir = Path(base_dir) if base_dir is not None else None
         if trainer is not None:
+            print(f"casa-sdf: {prior_weighting(self.config)}", flush=True)
             for line in mechanisms_off(self.config):
                 print(f"casa-sdf: {line}", flush=True)
             progress = self.training_progress
