@@ -112,3 +112,28 @@ def test_ns_export_pointcloud_with_its_defaults(trained, tmp_path):
         pytest.skip(f"ns-export imports open3d, which needs the system library {missing.group(1)}: {fix}")
     assert result.returncode == 0, (result.stdout + result.stderr)[-3000:]
     assert (tmp_path / "point_cloud.ply").stat().st_size > 1000
+
+
+def test_inference_renders_of_training_cameras_carry_prior_weight(trained):
+    """nerfstudio's tools load the pipeline in inference mode (ns-render, ns-viewer): a SAUA cache that is there
+    is loaded for the renders, so a training camera's render carries prior_weight (and a novel pose none)."""
+    from nerfstudio.utils.eval_utils import eval_setup
+
+    _, pipeline, _, _ = eval_setup(trained, test_mode="inference")
+    cameras = pipeline.datamanager.train_dataparser_outputs.cameras
+    render = pipeline.model.get_outputs_for_camera(cameras[1:2].to(pipeline.device))
+    maps = pipeline.datamanager.maps_for_camera(cameras[1:2])
+    expected = (torch.maximum(maps["u_sem"], maps["u_photo"]) < 0.5).float()
+    torch.testing.assert_close(render["prior_weight"][..., 0].cpu(), expected.cpu())
+
+
+@pytest.mark.slow
+def test_ns_render_dataset_renders_prior_weight(trained, tmp_path):
+    """The documented command: `ns-render dataset --split train --rendered-output-names prior_weight`."""
+    ns_render = Path(sys.executable).parent / "ns-render"
+    result = subprocess.run([str(ns_render), "dataset", "--load-config", str(trained), "--split", "train",
+                             "--rendered-output-names", "prior_weight", "--output-path", str(tmp_path / "renders")],
+                            capture_output=True, text=True, timeout=900)
+    assert result.returncode == 0, (result.stdout + result.stderr)[-3000:]
+    images = sorted((tmp_path / "renders").rglob("*.jpg")) + sorted((tmp_path / "renders").rglob("*.png"))
+    assert images, sorted(p.name for p in (tmp_path / "renders").rglob("*"))

@@ -42,9 +42,13 @@ class CasaUncertaintyDataManager(CasaDataManager):
         self._frame_of: Dict[str, Tensor] = {}
         super().__init__(config, device=device, test_mode=test_mode, world_size=world_size, local_rank=local_rank,
                          **kwargs)
-        # inference (mesh extraction, rendering) samples no training batches: no cache needed
+        # inference (mesh extraction, rendering) samples no training batches and needs no cache; a cache that is
+        # there is loaded all the same, so that renders of the training cameras (ns-render dataset --split train,
+        # the viewer snapped to a training camera) carry SAUA's prior_weight
         if test_mode != "inference" and self._wants_maps():
             self._load_maps()
+        elif test_mode == "inference" and self.config.uncertainty != "off" and self._cache_present():
+            self._load_maps_for_renders()
         sampler = getattr(self, "train_pixel_sampler", None)
         if (test_mode != "inference" and getattr(getattr(sampler, "config", None), "guide", "none") == "uncertainty"
                 and not self._maps):
@@ -59,11 +63,28 @@ class CasaUncertaintyDataManager(CasaDataManager):
         needs them (SAUA schedules other than uniform, CALADT's angmf signal) raises an error that
         names `casa precompute`."""
         if self.config.uncertainty == "auto":
-            from casa_plugin.saua.cache import MANIFEST_NAME, default_cache_dir
-
-            cache = self.config.uncertainty_dir or default_cache_dir(Path(self.config.dataparser.data))
-            return (Path(cache) / MANIFEST_NAME).is_file()
+            return self._cache_present()
         return self.config.uncertainty == "on"
+
+    def _cache_present(self) -> bool:
+        from casa_plugin.saua.cache import MANIFEST_NAME, default_cache_dir
+
+        cache = self.config.uncertainty_dir or default_cache_dir(Path(self.config.dataparser.data))
+        return (Path(cache) / MANIFEST_NAME).is_file()
+
+    def _load_maps_for_renders(self) -> None:
+        """The cache for renders only: one that cannot be used (stale, of other images) is named in a warning and
+        left out; the renders then carry no prior_weight, and nothing else changes."""
+        from casa_plugin.saua.cache import UncertaintyCacheError
+
+        try:
+            self._load_maps()
+        except UncertaintyCacheError as err:
+            import warnings
+
+            first = (str(err).splitlines() or [""])[0]
+            warnings.warn(f"renders carry no prior_weight: the SAUA cache cannot be used ({first})", stacklevel=2)
+            self._maps, self._frame_of = {}, {}
 
     # ------------------------------------------------------------------ loading
     def _load_maps(self) -> None:
