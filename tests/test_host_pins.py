@@ -90,20 +90,44 @@ def test_host_function_is_the_pinned_one(host, casa_code, pinned):
                               f"{casa_code} against the host, then pin the new hash in tests/test_host_pins.py")
 
 
+def casa_objects(casa_code: str) -> list:
+    """The casa objects a row's casa-code text names ("a.b.C.method and a.d (why)"), each imported; AssertionError
+    naming the dotted path that cannot be found."""
+    found = []
+    for dotted in casa_code.split(" (")[0].split(" and "):
+        parts = dotted.split(".")
+        for cut in range(len(parts), 0, -1):
+            try:
+                obj = importlib.import_module(".".join(parts[:cut]))
+            except ImportError:
+                continue
+            for part in parts[cut:]:
+                assert hasattr(obj, part), f"{dotted}: {part} is gone (the row names code that no longer exists)"
+                obj = getattr(obj, part)
+            found.append(obj)
+            break
+        else:
+            raise AssertionError(f"{dotted} cannot be imported")
+    return found
+
+
 def test_pinned_casa_code_exists():
+    """Every row names casa code that exists: a module, class or function of casa_plugin (not just any object)."""
+    assert len(PINS) >= 10
     for _, casa_code, _ in PINS:
-        for dotted in casa_code.split(" (")[0].split(" and "):
-            parts = dotted.split(".")
-            for cut in range(len(parts), 0, -1):
-                try:
-                    obj = importlib.import_module(".".join(parts[:cut]))
-                except ImportError:
-                    continue
-                for part in parts[cut:]:
-                    obj = getattr(obj, part)  # AttributeError: the row names code that is gone
-                break
-            else:
-                pytest.fail(f"{dotted} cannot be imported")
+        objects = casa_objects(casa_code)
+        assert objects, casa_code
+        assert all(d.startswith("casa_plugin.") for d in casa_code.split(" (")[0].split(" and ")), casa_code
+        for obj in objects:
+            assert inspect.ismodule(obj) or callable(obj), (casa_code, obj)
+
+
+def test_a_row_naming_code_that_is_gone_fails():
+    with pytest.raises(AssertionError, match="is gone"):
+        casa_objects("casa_plugin.ns.trainer.CasaTrainer.no_such_method (renamed)")
+    with pytest.raises(AssertionError, match="cannot be imported"):
+        casa_objects("no_such_package.module.function")
+    assert casa_objects("casa_plugin.ns.resume (a module)")[0].__name__ == "casa_plugin.ns.resume"
 
 
 def test_the_hash_sees_code_but_not_comments_or_docstrings():

@@ -94,7 +94,12 @@ def test_cli_on_a_synthetic_scene_in_metres(scene, tmp_path):
     first = json.loads(out.read_text())
     meta = json.loads((scene / "meta_data.json").read_text())
     assert first["images"] == len(meta["frames"])
-    assert first["wrong_prior_share"] == pytest.approx(meta["casa_synth"]["kappa"]["measured"]["wrong_prior_share"])
+    # the share of wrong-prior pixels, recomputed from the masks casa synth wrote (1 where the prior is wrong)
+    masks = sorted(scene.rglob("*_prior_error.npy"))
+    assert len(masks) == len(meta["frames"])
+    wrong = np.concatenate([np.load(m, allow_pickle=False).ravel() for m in masks])
+    assert set(np.unique(wrong)) <= {0, 1} and 0 < wrong.mean() < 1
+    assert first["wrong_prior_share"] == pytest.approx(float(wrong.mean()), rel=1e-9)
     assert 0 < first["median_m"] <= first["p90_m"] and 0 <= first["low_frequency_share"] <= 1
     # the residual is in metres: a worldtogt twice as large doubles every length
     meta["worldtogt"] = (np.asarray(meta["worldtogt"]) @ np.diag([2.0, 2.0, 2.0, 1.0])).tolist()

@@ -126,6 +126,7 @@ def test_the_sharpness_report_uses_the_runs_xi_scale(tiny_dataset, tmp_path):
     paper's tanh(|H_est| R)."""
     from test_casa_sdf import harness
 
+    from casa_plugin.ns.casa_sdf import field_units_per_metre
     from casa_plugin.ns.sharpness_report import vertex_sharpness
 
     flags = ["--pipeline.model.caladt.lambda-h", "1.0", "--pipeline.model.caladt.signal", "curvature"]
@@ -143,7 +144,12 @@ def test_the_sharpness_report_uses_the_runs_xi_scale(tiny_dataset, tmp_path):
         inv_s = float(field.deviation_network.get_variance().detach())
         h = curvature_proxy(torch.as_tensor(points), field.normals_no_graph(torch.as_tensor(points)),
                             field.normals_no_graph, field.caladt.delta_rel * field.caladt_radius)
-        expected = inv_s * (1.0 + field.xi_scale.frozen(h) ** field.caladt.alpha_h)
+        # the length in xi = tanh(|H_est| L), written out: the scene radius R (the paper's), or 0.0005 m in field
+        # units (the metric scale); gate open (tau = 1), lambda_H = 1: s = inv_s (1 + xi^alpha_H)
+        metre = field_units_per_metre(dict(model.kwargs.get("metadata") or {}))
+        length = field.caladt_radius if scale == "radius" else 0.0005 * metre
+        expected = inv_s * (1.0 + torch.tanh(h * length) ** 2.0)
+        assert field.caladt.alpha_h == 2.0  # the default the formula above writes out
         np.testing.assert_allclose(per_scale[scale], expected.numpy(), rtol=1e-4)
     assert not np.allclose(per_scale["radius"], per_scale["metric"])
 
