@@ -102,3 +102,14 @@ def test_a_setting_given_explicitly_does_not_follow_the_budget():
     assert follow_budget("cpu", []) == [] and follow_budget("cpu", ["--max-num-iterations", "2500"]) == []
     assert follow_budget("cpu", ["--max-num-iterations", "1"])[:2] == ["--optimizers.fields.scheduler.max-steps", "1"]
     assert "--steps-per-save" in follow_budget("cpu", ["--max-num-iterations", "1"])
+
+
+def test_a_budget_of_one_step_has_no_warm_up_and_a_schedule_that_still_works():
+    from casa_plugin.core.schedules import warmup_cosine_factor
+    from casa_plugin.experiments.recipes import follow_budget
+
+    flags = follow_budget("cpu", ["--max-num-iterations", "1"])
+    pairs = dict(zip(flags[::2], flags[1::2]))
+    assert pairs["--optimizers.fields.scheduler.max-steps"] == "1"
+    assert pairs["--optimizers.fields.scheduler.warm-up-end"] == "0"
+    assert warmup_cosine_factor(0, 0, 0.05, 1) == 1.0 and warmup_cosine_factor(4, 1, 0.05, 1) == 0.05

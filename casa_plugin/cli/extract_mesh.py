@@ -48,6 +48,10 @@ def run(args) -> int:
 
     from casa_plugin.cli.outputs import writable_file
 
+    # imported before any work: trimesh catches every exception (KeyboardInterrupt too) while it imports its parts,
+    # so a Ctrl-C / SIGTERM in the middle of that import would surface later as an unrelated TypeError
+    import trimesh  # noqa: F401
+
     if args.resolution < 16:
         raise CasaError(f"--resolution {args.resolution} is too small (>= 16)")
     writable_file(args.output, "--output", "mesh.ply")

@@ -19,5 +19,7 @@ def warmup_cosine_factor(step: int, warm_up_end: int, alpha: float, max_steps: i
     """
     if step < warm_up_end:
         return step / warm_up_end
+    if max_steps <= warm_up_end:  # no cosine phase left (a schedule as short as its warm-up): its end value
+        return alpha
     progress = (step - warm_up_end) / (max_steps - warm_up_end)
     return alpha + (1.0 - alpha) * (math.cos(math.pi * progress) + 1.0) * 0.5

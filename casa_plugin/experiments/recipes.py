@@ -75,8 +75,8 @@ def flag_value(argv: Sequence[str], flag: str) -> Optional[str]:
 
 def follow_budget(name: str, given: Sequence[str]) -> List[str]:
     """The recipe's settings that follow the step budget, as ns-train flags, for a run whose flags ``given`` set
-    ``--max-num-iterations N``: each ``[follows-budget]`` value x N / ``steps`` (rounded, at least 1), for the
-    flags ``given`` does not set. Empty when ``given`` sets no budget, the recipe's own, or the recipe has no
+    ``--max-num-iterations N``: each ``[follows-budget]`` value x N / ``steps`` (rounded; at least 1, but a
+    warm-up may become 0 and ends before step N), for the flags ``given`` does not set. Empty when ``given`` sets no budget, the recipe's own, or the recipe has no
     such table."""
     table = dict(load_recipe(name).get(BUDGET_TABLE) or {})
     steps = table.pop("steps", None)
@@ -93,5 +93,8 @@ def follow_budget(name: str, given: Sequence[str]) -> List[str]:
     for key, value in table.items():
         if f"--{key}" in given or any(token.startswith(f"--{key}=") for token in given):
             continue
-        flags += [f"--{key}", str(max(1, round(int(value) * budget_steps / int(steps))))]
+        scaled = round(int(value) * budget_steps / int(steps))
+        # a warm-up may shrink to none (and ends before the schedule does); every other setting stays >= 1
+        scaled = min(scaled, budget_steps - 1) if key.endswith("warm-up-end") else max(1, scaled)
+        flags += [f"--{key}", str(scaled)]
     return flags
