@@ -3,7 +3,8 @@ and replacing one on request.
 
 What a casa training leaves there: nerfstudio's ``config.yml``, the checkpoints in ``nerfstudio_models/``,
 TensorBoard's event files, and casa's own records (the reproducing command, SAUA's prior mass, CALADT's xi
-statistics). A folder *holds a run* when it has a checkpoint: a new training into it is refused unless it
+statistics); beside it, a study row keeps its status, mesh and scores. This module is the one place that
+names them. A folder *holds a run* when it has a checkpoint: a new training into it is refused unless it
 resumes that run or the user asked to replace it (``--overwrite``). The files of a training that saved no
 checkpoint (it failed or was refused before its first one) hold nothing to resume and are replaced, with a
 line. Replacing removes exactly those entries and nothing else the folder holds. Standard library only: every
@@ -23,8 +24,13 @@ CONFIG_FILE = "config.yml"
 MODEL_DIR = "nerfstudio_models"
 #: the prefix of TensorBoard's event files (``logging.relative_log_dir`` defaults to the run folder)
 EVENTS_PREFIX = "events.out.tfevents."
-#: casa's records of a run (the reproducing command, SAUA's prior mass, CALADT's xi statistics)
-CASA_RECORDS = ("casa_command.json", "saua_mass.json", "caladt_xi.json")
+#: casa's records of a run: the reproducing command, SAUA's prior mass, CALADT's xi statistics
+COMMAND_FILE, SAUA_MASS_FILE, CALADT_XI_FILE = "casa_command.json", "saua_mass.json", "caladt_xi.json"
+CASA_RECORDS = (COMMAND_FILE, SAUA_MASS_FILE, CALADT_XI_FILE)
+
+#: what casa ablate and casa demo keep beside a run (a study row's folder): the row's status, its mesh and the
+#: mesh's scores
+STATUS_FILE, MESH_FILE, METRICS_FILE = "status.json", "mesh.ply", "metrics.json"
 
 
 def holds_run(folder: Path) -> bool:
@@ -53,4 +59,5 @@ def remove_run(folder: Path) -> List[Path]:
     return removed
 
 
-__all__ = ["CASA_RECORDS", "CONFIG_FILE", "EVENTS_PREFIX", "MODEL_DIR", "holds_run", "remove_run", "run_entries"]
+__all__ = ["CALADT_XI_FILE", "CASA_RECORDS", "COMMAND_FILE", "CONFIG_FILE", "EVENTS_PREFIX", "MESH_FILE", "METRICS_FILE",
+           "MODEL_DIR", "SAUA_MASS_FILE", "STATUS_FILE", "holds_run", "remove_run", "run_entries"]

@@ -471,7 +471,7 @@ def test_what_cannot_be_resumed_is_trained_from_the_start_in_a_clean_folder(tmp_
                                                                         # the cpu recipe's settings that follow
                                                                         # the budget, at 4 steps
                                                                         "--optimizers.fields.scheduler.warm-up-end",
-                                                                        "1", "--pipeline.model.cos-anneal-end", "2",
+                                                                        "0", "--pipeline.model.cos-anneal-end", "2",
                                                                         "--steps-per-eval-image", "2",
                                                                         "--steps-per-eval-batch", "2"]
     assert (kept / "run/casa-sdf/run/nerfstudio_models/step-000000099.ckpt").is_file()

@@ -22,6 +22,8 @@ import time
 from pathlib import Path
 from typing import Dict, List, Optional, Tuple
 
+from casa_plugin.run_folder import CONFIG_FILE, MESH_FILE, METRICS_FILE
+
 #: the components-table row the demo trains (its flags live in configs/ablation/components.toml): CALADT on
 #: MonoSDF's uniform prior weights, the CASA row that beat MonoSDF (uniform) on every scene and seed of our
 #: study (docs/results/README.md)
@@ -160,7 +162,7 @@ def _train(config, row: Dict, data: Path, fresh: bool, timings: Dict[str, float]
     from casa_plugin.ns.method_configs import method_trainer_config
 
     _stage(f"3/6 training {row['method']} ({row['name']}) with the cpu recipe")
-    config_path = config.get_base_dir() / "config.yml"
+    config_path = config.get_base_dir() / CONFIG_FILE
     t0 = time.time()
     finished = False
     if config_path.is_file() and not fresh:
@@ -198,7 +200,7 @@ def _mesh(loaded, out: Path, resolution: int, timings: Dict[str, float]) -> Path
     mesh = extract_run_mesh(loaded, resolution)
     if len(mesh.faces) == 0:
         raise CasaError("the extracted mesh is empty: training failed to form a surface")
-    mesh_path = out / "mesh.ply"
+    mesh_path = out / MESH_FILE
     mesh.export(mesh_path)
     _timed(timings, "mesh_s", t0)
     return mesh_path
@@ -220,7 +222,7 @@ def _evaluate(mesh_path: Path, data: Path, out: Path, name: str, timings: Dict[s
         evaluation = run_evaluation(EvaluationOptions(
             mesh=mesh_path, gt=data / "gt_mesh.ply", data=data, protocol="scannet", cull="frustum-depth",
             regions=thresholds, error_map=out / "error_map", name=name,
-            parts=parts if parts.is_file() else None, output=out / "metrics.json"))
+            parts=parts if parts.is_file() else None, output=out / METRICS_FILE))
     except EvaluationError as err:
         raise CasaError(f"evaluation failed: {err}") from None
     _timed(timings, "eval_s", t0)
@@ -245,7 +247,7 @@ def _write_reports(out: Path, data: Path, row: Dict, extra: List[str], run_dir: 
     regions = evaluation.get("regions") or {}
     report = {
         "scene": str(data), "row": row["name"], "method": row["method"], "flags": extra,
-        "config": str(run_dir / "config.yml"), "mesh": str(mesh_path), "frame": "metric GT frame", "step": loaded.step,
+        "config": str(run_dir / CONFIG_FILE), "mesh": str(mesh_path), "frame": "metric GT frame", "step": loaded.step,
         "metrics_5cm": evaluation["metrics"], "regions": regions, "parts": evaluation.get("parts") or {},
         "reference": None if reference is None else {"row": REFERENCE_ROW, "metrics_5cm": reference[1]["metrics"],
                                                      "regions": reference[1].get("regions") or {},
@@ -275,6 +277,6 @@ def _write_reports(out: Path, data: Path, row: Dict, extra: List[str], run_dir: 
 def _run_page(run_dir: Path, out: Path, data: Path, mesh_path: Path, reference: Optional[Tuple[Path, Dict]]) -> None:
     from casa_plugin.experiments.run_page import write_run_page
 
-    page = write_run_page(run_dir, out / "report.html", data=data, mesh=mesh_path, metrics=out / "metrics.json",
+    page = write_run_page(run_dir, out / "report.html", data=data, mesh=mesh_path, metrics=out / METRICS_FILE,
                           reference=None if reference is None else (REFERENCE_ROW, reference[0]))
     print(f"casa demo: the run's page {page} ({page.stat().st_size / 1e6:.1f} MB; open it in a browser)")

@@ -17,6 +17,8 @@ import json
 import time
 from pathlib import Path
 
+from casa_plugin.run_folder import MESH_FILE
+
 
 def add_parser(subparsers) -> None:
     from casa_plugin.ns.extraction import BLOCK, FRAMES, LEVELS, RESOLUTION
@@ -54,7 +56,7 @@ def run(args) -> int:
 
     if args.resolution < 16:
         raise CasaError(f"--resolution {args.resolution} is too small (>= 16)")
-    writable_file(args.output, "--output", "mesh.ply")
+    writable_file(args.output, "--output", MESH_FILE)
     try:
         loaded = load_run(args.load_config, device=args.device, step=args.step)
     except CheckpointError as err:

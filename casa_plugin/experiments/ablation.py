@@ -52,6 +52,7 @@ from casa_plugin.experiments.output_lock import LOCK_FILE, LockHeld, OutputLock 
 from casa_plugin.experiments.provenance import run_provenance
 from casa_plugin.experiments.stages import budget_flags
 from casa_plugin.fileio import atomic_write_json
+from casa_plugin.run_folder import CONFIG_FILE, MESH_FILE, METRICS_FILE, MODEL_DIR, SAUA_MASS_FILE, STATUS_FILE
 
 #: per-face part labels of the GT mesh (casa synth writes them; casa eval --parts reads them)
 GT_PARTS_FILE = "gt_mesh_parts.npz"
@@ -131,7 +132,7 @@ def _run_dir(row_dir: Path, method: str) -> Path:
 def _xi_constant(table: str, row: Dict, seed: int, out: Path) -> float:
     """c for a ``xi_constant_from`` row: the mean near-surface xi logged by the source row's run."""
     source = row["xi_constant_from"]
-    status = _read_json(_row_dir(out, table, source, seed) / "status.json") or {}
+    status = _read_json(_row_dir(out, table, source, seed) / STATUS_FILE) or {}
     state = status.get("state")
     if state != "finished":
         raise RuntimeError(f"row '{row['name']}' needs the mean xi of row '{source}' (seed {seed}), which has not "
@@ -186,7 +187,7 @@ class RowRun:
                                                      MKL_NUM_THREADS=str(threads))
         self.row_dir = _row_dir(out, table, row["name"], seed)
         self.row_dir.mkdir(parents=True, exist_ok=True)
-        self.status_path, self.log = self.row_dir / "status.json", self.row_dir / "log.txt"
+        self.status_path, self.log = self.row_dir / STATUS_FILE, self.row_dir / "log.txt"
         self.run_dir = _run_dir(self.row_dir, row["method"])
         self.status: Dict = {"table": table, "row": row["name"], "seed": seed, "method": row["method"]}
         self.flags: List[str] = [*row["argv"], "--machine.seed", str(seed)]
@@ -205,11 +206,11 @@ class RowRun:
                            *self.flags)
         if curve_every:  # intermediate checkpoints only; the optimisation is the same
             self.train += ["--steps-per-save", str(curve_every), "--save-only-latest-checkpoint", "False"]
-        self.mesh, self.metrics = self.row_dir / "mesh.ply", self.row_dir / "metrics.json"
+        self.mesh, self.metrics = self.row_dir / MESH_FILE, self.row_dir / METRICS_FILE
 
     # ------------------------------------------------------------------ commands
     def extract_cmd(self, mesh_path: Path, step: Optional[int] = None) -> List[str]:
-        return _casa("extract-mesh", "--load-config", str(self.run_dir / "config.yml"), "--resolution",
+        return _casa("extract-mesh", "--load-config", str(self.run_dir / CONFIG_FILE), "--resolution",
                      str(self.resolution), *(["--step", str(step)] if step is not None else []), "--output",
                      str(mesh_path))
 
@@ -263,8 +264,8 @@ class RowRun:
         self._write(state="running")  # a killed run is recognised (and resumed) next time
         # resume only a run of these very flags; anything else left in the folder is removed, never mixed in
         resumable = (self.previous.get("state") in ("running", "failed", "interrupted") and self.same_flags
-                     and (self.run_dir / "config.yml").is_file()
-                     and bool(_checkpoint_steps(self.run_dir / "nerfstudio_models")))
+                     and (self.run_dir / CONFIG_FILE).is_file()
+                     and bool(_checkpoint_steps(self.run_dir / MODEL_DIR)))
         code = _train(self.train, self.run_dir, self.row_dir, self.log, resumable, self.status, self.label, self.env)
         if not self.status.get("resumed"):  # trained from the start: nothing of an earlier run's code or machine
             self.status["provenance"].pop("resumed_from", None)
@@ -307,13 +308,13 @@ class RowRun:
     def _run_records(self) -> Dict:
         """What the run folder says about the run: the reproducing command, prior mass, mean xi."""
         return {"reproduce": (_read_json(self.run_dir / COMMAND_FILE) or {}).get("command"),
-                "prior_mass": _read_json(self.run_dir / "saua_mass.json"),
+                "prior_mass": _read_json(self.run_dir / SAUA_MASS_FILE),
                 "caladt_xi": _read_json(self.run_dir / "caladt_xi.json")}
 
     def _curve(self, result: Dict) -> Optional[Dict]:
         """Every kept checkpoint but the last meshed and evaluated (``status["curve"]``); the failure, if any."""
         curve = []
-        steps = _checkpoint_steps(self.run_dir / "nerfstudio_models")
+        steps = _checkpoint_steps(self.run_dir / MODEL_DIR)
         for step in steps[:-1]:  # the last one is the run's own result
             mesh, metrics = self.row_dir / "curve" / f"mesh-{step}.ply", self.row_dir / "curve" / f"metrics-{step}.json"
             for cmd in (self.extract_cmd(mesh, step), self.eval_cmd(mesh, metrics)):
@@ -330,7 +331,7 @@ class RowRun:
 
 def _unfinished_training(run_dir: Path) -> Optional[str]:
     """Why the run folder's training is not finished (no checkpoint, or none of its last step), else None."""
-    steps = _checkpoint_steps(run_dir / "nerfstudio_models")
+    steps = _checkpoint_steps(run_dir / MODEL_DIR)
     if not steps:
         return "training wrote no checkpoint"
     total = (_read_json(run_dir / COMMAND_FILE) or {}).get("max_num_iterations")
@@ -469,7 +470,7 @@ def _run_tables(names, data, out, recipe, iterations, seeds, resolution, extra, 
         print(f"casa ablate: {task.key}: " + (outcome(status) if status else missing), flush=True)
 
     if report_only:
-        statuses = [_read_json(_row_dir(out, t.table, t.row["name"], t.seed) / "status.json") for t in tasks]
+        statuses = [_read_json(_row_dir(out, t.table, t.row["name"], t.seed) / STATUS_FILE) for t in tasks]
         for task, status in zip(tasks, statuses):
             report(task, status)
     elif slurm is not None:
@@ -477,7 +478,7 @@ def _run_tables(names, data, out, recipe, iterations, seeds, resolution, extra, 
             tasks, _slurm_job,
             lambda t: (t.table, t.row, t.seed, str(data), str(out), recipe, iterations, resolution, str(thresholds),
                        list(extra), curve_every, slurm.cpus_per_job),
-            lambda t: _read_json(_row_dir(out, t.table, t.row["name"], t.seed) / "status.json"),
+            lambda t: _read_json(_row_dir(out, t.table, t.row["name"], t.seed) / STATUS_FILE),
             lambda s: bool(s) and s.get("state") in RESULT_STATES, out / "slurm", slurm)
         for task, status in zip(tasks, statuses):
             report(task, status)
@@ -498,7 +499,7 @@ def _run_tables(names, data, out, recipe, iterations, seeds, resolution, extra, 
         for row in table["rows"]:  # rows not run now: their earlier results, where there are any
             if not statuses_of[row["name"]]:
                 statuses_of[row["name"]] = [
-                    s for s in (_read_json(_row_dir(out, name, row["name"], seed) / "status.json") for seed in seeds)
+                    s for s in (_read_json(_row_dir(out, name, row["name"], seed) / STATUS_FILE) for seed in seeds)
                     if s is not None]
         written.append(write_table(table, statuses_of, out, header))
         if report_only:  # a difference between runs of other machines or code is not the rows' alone

@@ -14,6 +14,7 @@ from typing import Dict, List, Optional, Sequence
 
 from casa_plugin.experiments import provenance as P
 from casa_plugin.experiments.ablation_tables import METRIC_LABELS, row_slug
+from casa_plugin.run_folder import STATUS_FILE
 
 REGIONS = ("planar", "transitional", "high_frequency")
 #: a row's outcomes that are results (a rerun with the same flags keeps them): a mesh evaluated, or a
@@ -108,7 +109,7 @@ def write_table(table: Dict, statuses: Dict[str, List[Dict]], out: Path, header:
     for row in table["rows"]:  # a score that is not a number (a hand-edited file) is one line, not a traceback
         for r in statuses.get(row["name"], []):
             found = not_a_number(r, out / "runs" / table["table"] / row_slug(row["name"]) / f"seed{r.get('seed')}"
-                                 / "status.json")
+                                 / STATUS_FILE)
             if found:
                 raise RuntimeError(found)
     extra_columns = ["F planar", "F transitional", "F high-freq", "thin recall", "thin prec", "M", "M / M_base",

@@ -17,6 +17,8 @@ from enum import Enum
 from pathlib import PurePath
 from typing import Any, List
 
+from casa_plugin.run_folder import COMMAND_FILE  # the file casa train writes beside config.yml
+
 #: options that say where a run goes or how it is watched, not what is trained
 LOCATION_OPTIONS = frozenset({"output-dir", "experiment-name", "timestamp", "vis", "relative-model-dir",
                               "pipeline.datamanager.data", "pipeline.datamanager.dataparser.data",
@@ -71,10 +73,6 @@ def config_flags(config: Any, default: Any) -> List[str]:
     out: List[str] = []
     _walk(config, default, "", out)
     return out
-
-
-#: the file ``casa train`` writes beside config.yml: the flags and the command that reproduce the run
-COMMAND_FILE = "casa_command.json"
 
 
 def reproducing_command(method: str, data: Any, flags: List[str]) -> str:

@@ -27,6 +27,8 @@ from typing import Dict, List, Optional, Tuple
 
 import numpy as np
 
+from casa_plugin.run_folder import CONFIG_FILE, MESH_FILE, METRICS_FILE, MODEL_DIR, SAUA_MASS_FILE, STATUS_FILE
+
 #: faces whose centre lies above this fraction of the GT's height are left out of the 3D view (the ceiling)
 CEILING_CUT = 0.9
 #: the page's sections, in order: the header (method, dataset, steps, the reproducing command), the metrics (and a
@@ -65,21 +67,21 @@ def find_run(run_dir: Path, mesh: Optional[Path] = None, metrics: Optional[Path]
     """The run's files; refused with a :class:`RunPageError` naming what is missing and how to make it."""
     run_dir = Path(run_dir)
     row_dir, status = None, None
-    if (run_dir / "config.yml").is_file():
+    if (run_dir / CONFIG_FILE).is_file():
         ns_dir = run_dir
-    elif (run_dir / "status.json").is_file() or (run_dir / "run").is_dir():
-        row_dir, status = run_dir, _read_json(run_dir / "status.json") or {}
+    elif (run_dir / STATUS_FILE).is_file() or (run_dir / "run").is_dir():
+        row_dir, status = run_dir, _read_json(run_dir / STATUS_FILE) or {}
         method = status.get("method")
         found = [run_dir / "run" / method / "run"] if method else sorted(run_dir.glob("run/*/run"))
-        if not found or not (found[0] / "config.yml").is_file():
+        if not found or not (found[0] / CONFIG_FILE).is_file():
             raise RunPageError(f"{run_dir} holds no nerfstudio run folder run/<method>/run/config.yml: train it "
                                "with `casa ablate` (or `casa train`)")
         ns_dir = found[0]
-        mesh, metrics = mesh or run_dir / "mesh.ply", metrics or run_dir / "metrics.json"
+        mesh, metrics = mesh or run_dir / MESH_FILE, metrics or run_dir / METRICS_FILE
     else:
         raise RunPageError(f"{run_dir} is neither an ablation row folder (status.json, run/<method>/run/) nor a "
                            "nerfstudio run folder (config.yml)")
-    config = ns_dir / "config.yml"
+    config = ns_dir / CONFIG_FILE
     if mesh is None or not Path(mesh).is_file():
         raise RunPageError(f"no mesh{f' {mesh}' if mesh else ''} for {run_dir}: make it with `casa extract-mesh "
                            f"--load-config {config} --output {mesh or 'MESH.ply'}`"
@@ -280,7 +282,7 @@ def _header(files: RunFiles, config, data: Path, result: Dict) -> Tuple[str, str
     sidecar = files.sidecar
     method = command.get("method") or getattr(config, "method_name", None) or "unknown method"
     total = command.get("max_num_iterations") or getattr(config, "max_num_iterations", None)
-    checkpoints = checkpoint_files(files.run_dir / "nerfstudio_models")
+    checkpoints = checkpoint_files(files.run_dir / MODEL_DIR)
     step = sidecar.get("step", checkpoints[0][0] if checkpoints else None)
     steps = f"{total} iterations" if total else "unknown"
     if step is not None:
@@ -344,17 +346,17 @@ def write_run_page(run_dir: Path, output: Path, data: Optional[Path] = None, mes
     result = _read_json(files.metrics)
     if not isinstance(result, dict) or "metrics" not in result:
         raise RunPageError(f"{files.metrics} is not the output of `casa eval` (no 'metrics'): rerun casa eval")
-    for record, path in ((result, files.metrics), (files.status, files.row_dir and files.row_dir / "status.json")):
+    for record, path in ((result, files.metrics), (files.status, files.row_dir and files.row_dir / STATUS_FILE)):
         found = not_a_number(record, path) if record else None
         if found:  # e.g. "fscore": "0.9": one line naming the file and the key, not a traceback in the table
             raise RunPageError(found)
     try:
-        config = read_config(files.run_dir / "config.yml")
+        config = read_config(files.run_dir / CONFIG_FILE)
     except CheckpointError as err:
         log(f"casa report run: warning: {err}")
         config = None
     data = _data_dir(data, config, result)
-    mass = _read_json(files.run_dir / "saua_mass.json")
+    mass = _read_json(files.run_dir / SAUA_MASS_FILE)
     ref = _reference_row(reference)
     try:
         pred_v, pred_f = load_mesh(files.mesh, "predicted")
@@ -374,7 +376,7 @@ def write_run_page(run_dir: Path, output: Path, data: Optional[Path] = None, mes
     sections.append(_curve_section(files))
     log("casa report run: SAUA figures")
     sections += _saua_sections(data, config, mass)
-    sections.append(_sharpness_section(files.run_dir / "config.yml", sharpness_resolution, log) if sharpness
+    sections.append(_sharpness_section(files.run_dir / CONFIG_FILE, sharpness_resolution, log) if sharpness
                     else _left_out("sharpness", "NeuS sharpness s(x)", "skipped (--no-sharpness)."))
     page = _page(title, sections)
     output = Path(output)
@@ -395,7 +397,7 @@ def _reference_row(reference: Optional[Tuple[str, Path]]) -> Optional[Tuple[str,
     found = not_a_number(ref_result, reference[1])
     if found:
         raise RunPageError(f"--reference {found}")
-    ref_mass = ref_result.get("prior_mass") or (_read_json(Path(reference[1]).parent / "status.json") or {}).get(
+    ref_mass = ref_result.get("prior_mass") or (_read_json(Path(reference[1]).parent / STATUS_FILE) or {}).get(
         "prior_mass")
     return reference[0], ref_result, ref_mass
 

@@ -14,6 +14,8 @@ import shlex
 from pathlib import Path
 from typing import Iterator, List, Optional
 
+from casa_plugin.run_folder import CONFIG_FILE
+
 METHODS = ("casa-monosdf", "casa-sdf")
 
 def budget_flags(iterations: int) -> List[str]:
@@ -118,7 +120,7 @@ def train(config) -> Path:
     from nerfstudio.scripts.train import main as ns_train_main
 
     ns_train_main(config)
-    return config.get_base_dir() / "config.yml"
+    return config.get_base_dir() / CONFIG_FILE
 
 
 __all__ = ["METHODS", "RunFolderTaken", "budget_flags", "build_config", "own_run_folder", "train", "trainer_argv",

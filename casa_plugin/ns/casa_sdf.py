@@ -28,6 +28,7 @@ from casa_plugin.ns.caladt import CaladtConfig, CaladtSDFField, CaladtSDFFieldCo
 from casa_plugin.ns.keys import PRIOR_WEIGHT, U_PHOTO, U_SEM, U_TOTAL
 from casa_plugin.ns.model import CasaMonoSDFModel, CasaMonoSDFModelConfig
 from casa_plugin.ns.progress import TrainingProgress
+from casa_plugin.run_folder import CALADT_XI_FILE, SAUA_MASS_FILE
 from casa_plugin.ns.settings import first_problem, flag, integer_problem, number_problem, refuse_problem
 
 
@@ -166,8 +167,6 @@ HISTOGRAMS_PER_RUN = 20
 WEIGHT_BINS = (0.0, 0.25, 0.5, 0.75, 1.0)
 
 #: files every casa-sdf training writes into its run folder (beside config.yml)
-SAUA_MASS_FILE = "saua_mass.json"
-CALADT_XI_FILE = "caladt_xi.json"
 
 
 class CasaSDFModel(CasaMonoSDFModel):

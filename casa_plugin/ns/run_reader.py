@@ -28,6 +28,7 @@ import numpy as np
 
 from casa_plugin.ns.checkpoint import (CheckpointError, diverged_message, newest_readable_checkpoint,
                                        non_finite_tensors, step_checkpoint)
+from casa_plugin.run_folder import CONFIG_FILE
 
 
 # ----------------------------------------------------------------------------- config.yml
@@ -247,7 +248,7 @@ def read_config(config_path: Path):
 def load_run_config(run_dir: Path):
     """The TrainerConfig of a run folder, pointed at that folder (wherever the run was started from)."""
     run_dir = Path(run_dir)
-    config_path = run_dir / "config.yml"
+    config_path = run_dir / CONFIG_FILE
     if not config_path.is_file():
         raise CheckpointError(f"{config_path} not found: pass the run folder that holds config.yml and "
                               "nerfstudio_models/")
