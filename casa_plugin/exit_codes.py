@@ -31,6 +31,10 @@ TABLE = (
     (INTERRUPTED, "interrupted (Ctrl-C or SIGTERM); casa train --resume RUN_DIR continues"),
 )
 
+#: the environment variable a runner (``casa ablate``) sets for its children, holding its PID: a child asks the
+#: kernel to end it when the runner ends (it then exits as interrupted, :data:`INTERRUPTED`)
+DIE_WITH_PARENT = "CASA_DIE_WITH_PARENT"
+
 
 def epilogue() -> str:
     """The table as the text of an argparse epilogue."""

@@ -57,8 +57,7 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
-#: set by ``casa ablate`` for its children: the runner's PID (the child dies with it)
-DIE_WITH_PARENT = "CASA_DIE_WITH_PARENT"
+DIE_WITH_PARENT = exit_codes.DIE_WITH_PARENT  # set by ``casa ablate`` for its children: the runner's PID
 
 
 def die_with_parent() -> None:

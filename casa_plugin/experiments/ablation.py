@@ -60,7 +60,7 @@ GT_PARTS_FILE = "gt_mesh_parts.npz"
 #: and precision are undefined (no reconstructed point) and left empty
 NO_SURFACE_METRICS = {"acc": None, "comp": None, "prec": None, "recall": 0.0, "fscore": 0.0}
 #: the environment a child gets: it dies with this runner (casa_plugin.cli.die_with_parent reads it)
-DIE_WITH_PARENT = "CASA_DIE_WITH_PARENT"
+DIE_WITH_PARENT = exit_codes.DIE_WITH_PARENT
 
 
 def _casa(*args: str) -> List[str]:
