@@ -124,3 +124,27 @@ def test_a_run_folder_whose_config_holds_a_bad_setting_is_refused(tmp_path):
     with pytest.raises(CheckpointError, match=r"config\.yml: --pipeline\.model\.caladt\.lambda-h must be a finite "
                                               r"number >= 0 \(got -50\.0\)"):
         read_config(path)
+
+
+def test_help_casa_lists_every_casa_flag_and_each_is_a_real_flag(capsys):
+    """`casa train --help-casa`: each CALADT / SAUA / guided-ray flag with its default, and every line's flag and
+    default parse as ns-train casa-sdf options giving that default back."""
+    import re
+
+    from casa_plugin.experiments.stages import build_config, trainer_argv
+
+    code, out, _ = run_casa(["train", "--help-casa"], capsys)
+    assert code == 0
+    rows = re.findall(r"^  (--\S+) (\S+) \(default: (.*)\)$", out, flags=re.M)
+    names = [flag for flag, _, _ in rows]
+    for expected in (CALADT + "lambda-h", CALADT + "tau-0", CALADT + "xi-points", SAUA + "lambda-base",
+                     SAUA + "matched-to", SAUA + "eta", "--pipeline.datamanager.pixel-sampler.guide"):
+        assert expected in names, expected
+    argv = []
+    for flag, _, default in rows:
+        if default != "None":
+            argv += [flag, default.strip("'")]
+    config = build_config("casa-sdf", trainer_argv("casa-sdf", "cpu", None, Path("outputs"), None, "run", argv))
+    model = config.pipeline.model
+    assert (model.caladt.lambda_h, model.saua.lambda_base, model.saua.matched_to) == (1.0, "matched", "uniform")
+    assert len(out.splitlines()) < 150  # a page, not ns-train's several hundred lines

@@ -37,6 +37,8 @@ def add_parser(subparsers) -> None:
     p.add_argument("--method", default="casa-monosdf", choices=METHODS, help="registered method (default: %(default)s)")
     p.add_argument("--recipe", default="paper", help="recipe name in configs/ (default: %(default)s); see --list-recipes")
     p.add_argument("--list-recipes", action="store_true", help="print the recipes and their flags, then exit")
+    p.add_argument("--help-casa", action="store_true",
+                   help="print only CASA's own flags (CALADT, SAUA, guided rays) with defaults and meaning, then exit")
     p.add_argument("--resume", type=Path, default=None, metavar="RUN_DIR",
                    help="continue the run in RUN_DIR (its config.yml) to its original end; other options are ignored")
     p.add_argument("--data", type=Path, help="dataset root (sdfstudio layout, meta_data.json)")
@@ -75,6 +77,11 @@ def run(args) -> int:
     from casa_plugin.experiments.recipes import available_recipes, load_recipe, recipe_flags
     from casa_plugin.experiments.stages import train
 
+    if args.help_casa:
+        from casa_plugin.ns.settings import casa_settings_help
+
+        print(casa_settings_help(), end="")
+        return 0
     if args.list_recipes:
         for name in available_recipes():
             print(f"{name}: {load_recipe(name).get('description', '')}")

@@ -120,6 +120,74 @@ def config_problem(config) -> Optional[str]:
     return None
 
 
+def field_docstrings(cls) -> dict:
+    """{field name: the docstring written under it} of a dataclass's source (the convention tyro reads too)."""
+    import ast
+    import inspect
+    import textwrap
+
+    try:
+        tree = ast.parse(textwrap.dedent(inspect.getsource(cls)))
+    except (OSError, TypeError):
+        return {}
+    body = tree.body[0].body if tree.body and isinstance(tree.body[0], ast.ClassDef) else []
+    found = {}
+    for node, after in zip(body, body[1:]):
+        if (isinstance(node, ast.AnnAssign) and isinstance(node.target, ast.Name) and isinstance(after, ast.Expr)
+                and isinstance(after.value, ast.Constant) and isinstance(after.value.value, str)):
+            found[node.target.id] = " ".join(after.value.value.split())
+    return found
+
+
+#: the casa settings ``casa train --help-casa`` lists: (heading, config class path, flag kind)
+CASA_SETTINGS = (("CALADT (the spatially varying NeuS sharpness)", "casa_plugin.ns.caladt:CaladtConfig", "CaladtConfig"),
+                 ("SAUA (the per-pixel prior weights)", "casa_plugin.ns.casa_sdf:SauaConfig", "SauaConfig"),
+                 ("Guided rays (ours)", "casa_plugin.ns.data:SingleImagePixelSamplerConfig",
+                  "SingleImagePixelSamplerConfig"))
+
+
+def casa_settings_help(width: int = 100) -> str:
+    """CASA's own flags with their defaults and descriptions, as ``casa train --help-casa`` prints them (ns-train's
+    --help lists them among several hundred host options)."""
+    import dataclasses
+    import importlib
+    import textwrap
+    import typing
+
+    lines = ["CASA's settings (casa-sdf), given after -- to casa train or directly to ns-train casa-sdf; every value",
+             "is checked when the config is built (a value out of its range is one line naming its range).", ""]
+    for heading, path, kind in CASA_SETTINGS:
+        module, name = path.split(":")
+        cls = getattr(importlib.import_module(module), name)
+        docs = field_docstrings(cls)
+        try:
+            hints = typing.get_type_hints(cls)
+        except Exception:  # noqa: BLE001 - an annotation that cannot be resolved is shown as written
+            hints = {}
+        lines.append(heading)
+        for f in dataclasses.fields(cls):
+            if f.name.startswith("_") or f.name not in docs:
+                continue
+            default = f.default if f.default is not dataclasses.MISSING else (
+                f.default_factory() if f.default_factory is not dataclasses.MISSING else None)
+            lines.append(f"  {flag(kind, f.name)} {_type_text(hints.get(f.name, f.type))} (default: {default!r})")
+            lines += textwrap.wrap(docs[f.name], width=width, initial_indent="      ", subsequent_indent="      ")
+        lines.append("")
+    return "\n".join(lines).rstrip() + "\n"
+
+
+def _type_text(annotation) -> str:
+    """An annotation as a help line shows it: ``{a,b}`` for a Literal, ``float|{matched}`` for a Union."""
+    import typing
+
+    origin, args = typing.get_origin(annotation), typing.get_args(annotation)
+    if origin is typing.Literal:
+        return "{" + ",".join(str(a) for a in args) + "}"
+    if origin is typing.Union:
+        return "|".join(_type_text(a) for a in args if a is not type(None)) + ("|None" if type(None) in args else "")
+    return getattr(annotation, "__name__", str(annotation).replace("typing.", ""))
+
+
 def install_one_line_errors() -> None:
     """Print an uncaught :class:`SettingsError` as one line (``ns-train: error: ...``), not a traceback.
 
@@ -151,5 +219,5 @@ def _program() -> str:
     return os.path.basename(sys.argv[0]) if sys.argv and sys.argv[0] else "casa"
 
 
-__all__ = ["FLAG_PREFIX", "SettingsError", "config_problem", "first_problem", "flag", "install_one_line_errors",
-           "integer_problem", "number_problem", "refuse_problem"]
+__all__ = ["CASA_SETTINGS", "FLAG_PREFIX", "SettingsError", "casa_settings_help", "config_problem", "field_docstrings",
+           "first_problem", "flag", "install_one_line_errors", "integer_problem", "number_problem", "refuse_problem"]
