@@ -172,3 +172,24 @@ def test_where_the_curriculum_starts_after_a_load():
     trainer.continues_run = True
     trainer._start_curriculum_after({"step": 299, "pipeline": {"w": 1}})
     assert progress.start_step == 0  # a resume of a run of before the progress was kept: as it was trained
+
+
+def test_the_progress_table_shows_the_loss(monkeypatch):
+    from nerfstudio.configs.base_config import LocalWriterConfig
+    from nerfstudio.utils import writer
+
+    from casa_plugin.ns.trainer import TRAIN_LOSS, show_loss_in_progress
+
+    local = LocalWriterConfig(enable=True).setup()
+    assert TRAIN_LOSS not in local.stats_to_track  # nerfstudio's own columns
+    monkeypatch.setattr(writer, "EVENT_WRITERS", [local])
+    show_loss_in_progress()
+    show_loss_in_progress()
+    assert local.stats_to_track.count(TRAIN_LOSS) == 1
+    monkeypatch.setitem(writer.GLOBAL_BUFFER, "max_iter", 10)
+    monkeypatch.setitem(writer.GLOBAL_BUFFER, "step", 0)
+    monkeypatch.setitem(writer.GLOBAL_BUFFER, "steps_per_log", 1)
+    monkeypatch.setattr(writer, "EVENT_STORAGE", [{"name": TRAIN_LOSS, "write_type": None, "event": 0.25, "step": 0}])
+    latest, _ = local._consolidate_events()
+    local._update_header(latest, True)
+    assert TRAIN_LOSS in local.past_mssgs[0]

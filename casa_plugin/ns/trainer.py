@@ -100,6 +100,7 @@ class CasaTrainer(Trainer):
         #: ``casa train --resume`` sets it from the checkpoint (``RUN_END_KEY``) instead
         self.run_end_step = self._start_step + int(self.config.max_num_iterations)
         self.show_progress_to(self.run_end_step)
+        show_loss_in_progress()
         removed = remove_stale_temporaries(self.checkpoint_dir)
         if removed:
             CONSOLE.print(f"casa: removed {len(removed)} partial checkpoint file(s) an interrupted write left "
@@ -373,6 +374,21 @@ class CasaTrainer(Trainer):
         """The model's own checkpoint entries (``checkpoint_extras``: CALADT's xi lattice), if it has any."""
         model = self._model()
         return model.checkpoint_extras() if hasattr(model, "checkpoint_extras") else {}
+
+
+#: the scalar nerfstudio's trainer logs every steps-per-log steps (``writer.put_scalar(name="Train Loss")``)
+TRAIN_LOSS = "Train Loss"
+
+
+def show_loss_in_progress() -> None:
+    """nerfstudio's progress table (its local writer) lists time per step, rays per second and the ETA, not the
+    loss: add the loss it logs to the columns shown."""
+    from nerfstudio.utils import writer
+
+    for event_writer in writer.EVENT_WRITERS:
+        tracked = getattr(event_writer, "stats_to_track", None)
+        if isinstance(event_writer, writer.LocalWriter) and isinstance(tracked, list) and TRAIN_LOSS not in tracked:
+            tracked.append(TRAIN_LOSS)
 
 
 def mismatch_text(error: str) -> Optional[str]:
