@@ -113,6 +113,8 @@ def test_a_checkpoint_of_another_architecture_is_one_line(tiny_dataset, tmp_path
     assert_one_clear_line(code, err, 2, ["does not fit this model", "in the checkpoint", "in this model",
                                          "more mismatch", "architecture flags", "casa train --method casa-monosdf"])
     assert "size mismatch for" not in err
+    other = tmp_path / "out" / tiny_dataset.name / "casa-monosdf" / "other"
+    assert not any(other.glob("*.yml")) and not (other / "casa_command.json").exists()  # nothing of it is left
 
 
 def test_tau_counts_from_the_start_step():

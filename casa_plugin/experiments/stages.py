@@ -81,7 +81,8 @@ def own_run_folder(run_dir: Path, overwrite: bool = False, resume: bool = False,
     refused while this one runs), and a folder that holds a run (a checkpoint:
     :func:`casa_plugin.run_folder.holds_run`) is refused unless ``resume`` (continue that run) or ``overwrite``
     (its config, checkpoints, event files and casa's records are removed first, and named). A refusal deletes
-    nothing. The files of a training that saved no checkpoint are replaced, with a line.
+    nothing. The files of a training that saved no checkpoint are replaced, with a line; those of a training
+    refused at its setup (exit status REFUSED, no checkpoint) are removed when it stops.
 
     Raises:
         RunFolderTaken: the folder is held by another training, or holds a run and neither flag was given.
@@ -110,7 +111,14 @@ def own_run_folder(run_dir: Path, overwrite: bool = False, resume: bool = False,
             removed = remove_run(run_dir)
             print(f"{owner}: {run_dir} held a training that saved no checkpoint; replacing its files (removed "
                   f"{', '.join(p.name for p in removed)})", flush=True)
-        yield run_dir
+        try:
+            yield run_dir
+        except SystemExit as stop:  # the training refused its setup (a checkpoint that does not fit, say)
+            from casa_plugin import exit_codes
+
+            if stop.code == exit_codes.REFUSED and not resume and not holds_run(run_dir):
+                remove_run(run_dir)  # the config and records of a training that never ran: nothing is left
+            raise
     finally:
         lock.release()
 
