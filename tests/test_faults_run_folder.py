@@ -11,41 +11,16 @@ run, are refused and change nothing; ``--overwrite`` replaces the run; ``--resum
 from __future__ import annotations
 
 import json
-import os
 import shutil
 import subprocess
 import sys
-import time
 from pathlib import Path
 
 import numpy as np
 import pytest
 
 from bad_input_helpers import FAST_TRAIN, assert_one_clear_line, run_casa, train_argv
-
-CASA = [sys.executable, "-m", "casa_plugin.cli"]
-
-
-@pytest.fixture(scope="module")
-def trained_run(tiny_dataset, tmp_path_factory) -> Path:
-    """config.yml of a finished 3-step casa-monosdf run on `tiny` (checkpoint of its last step)."""
-    from casa_plugin.cli import main
-
-    out = tmp_path_factory.mktemp("run-folder")
-    assert main([str(a) for a in train_argv(tiny_dataset, out, "--max-num-iterations", "3",
-                                            "--steps-per-save", "1")]) == 0
-    return out / tiny_dataset.name / "casa-monosdf" / "run" / "config.yml"
-
-
-class _Exploit:
-    """Pickles to os.system(...)."""
-
-    def __init__(self, marker: Path) -> None:
-        self.marker = marker
-
-    def __reduce__(self):
-        return (os.system, (f"touch {self.marker}",))
-
+from test_faults import CASA, _Exploit, _wait_for, trained_run  # noqa: F401 (trained_run: a fixture)
 
 def _copy_run(config: Path, tmp_path: Path) -> Path:
     run = tmp_path / "shared" / "exp" / "casa-monosdf" / "run"
@@ -219,15 +194,6 @@ def test_overwrite_replaces_the_run_and_names_what_it_removed(trained_run, tmp_p
     assert [s for s, _ in checkpoint_files(run / "nerfstudio_models")] == [1]  # only the new run's
     assert read_config(run / "config.yml").max_num_iterations == 2
     assert (run / "notes.txt").read_text() == "mine"
-
-
-def _wait_for(predicate, timeout: float, what: str):
-    end = time.time() + timeout
-    while time.time() < end:
-        if predicate():
-            return
-        time.sleep(0.1)
-    raise AssertionError(f"timed out waiting for {what}")
 
 
 @pytest.mark.slow

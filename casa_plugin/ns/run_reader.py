@@ -174,33 +174,18 @@ def _is_run_class(obj) -> bool:
 def foreign_target(config) -> Optional[str]:
     """One line naming the first component of a read config whose ``_target`` is not the one a casa run builds
     for its config class (nerfstudio's plain ``Trainer`` in a TrainerConfig, say), or None."""
+    from casa_plugin.ns.settings import config_parts
+
     admitted = run_classes()[1]
-    seen: set = set()
-
-    def visit(value, where: str) -> Optional[str]:
-        if id(value) in seen:
-            return None
-        seen.add(id(value))
-        if is_dataclass(value) and not isinstance(value, type):
-            allowed = admitted.get(type(value))
-            target = vars(value).get("_target")
-            if allowed is not None and "_target" in vars(value) and target not in allowed:
-                shown = getattr(target, "__qualname__", repr(target))
-                module = getattr(target, "__module__", "")
-                return (f"{where or 'the config'} builds {module + '.' if module else ''}{shown}, not casa's "
-                        f"{', '.join(sorted(getattr(t, '__qualname__', str(t)) for t in allowed))}")
-            for name, item in vars(value).items():
-                found = visit(item, f"{where}.{name}" if where else name)
-                if found:
-                    return found
-        elif isinstance(value, dict):
-            for key, item in value.items():
-                found = visit(item, f"{where}.{key}" if where else str(key))
-                if found:
-                    return found
-        return None
-
-    return visit(config, "")
+    for where, part in config_parts(config):
+        allowed = admitted.get(type(part))
+        target = vars(part).get("_target")
+        if allowed is not None and "_target" in vars(part) and target not in allowed:
+            shown = getattr(target, "__qualname__", repr(target))
+            module = getattr(target, "__module__", "")
+            return (f"{where or 'the config'} builds {module + '.' if module else ''}{shown}, not casa's "
+                    f"{', '.join(sorted(getattr(t, '__qualname__', str(t)) for t in allowed))}")
+    return None
 
 
 def read_config(config_path: Path):

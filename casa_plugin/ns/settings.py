@@ -17,7 +17,7 @@ from __future__ import annotations
 import dataclasses
 import math
 import sys
-from typing import Iterator, Optional
+from typing import Iterator, Optional, Tuple
 
 #: how each config's flags are spelled on the command line (the dotted path of its field in TrainerConfig)
 FLAG_PREFIX = {
@@ -88,27 +88,29 @@ def refuse_problem(config) -> None:
         raise SettingsError(problem)
 
 
-def _configs(value, seen=None) -> Iterator[object]:
-    """Every dataclass instance inside ``value`` (a TrainerConfig read from a run folder, say)."""
+def config_parts(value, where: str = "", seen=None) -> Iterator[Tuple[str, object]]:
+    """(dotted path, instance) of every dataclass inside ``value`` (a TrainerConfig read from a run folder, say),
+    each once: ``("pipeline.model.caladt", CaladtConfig(...))``; the top level's path is ``""``."""
     seen = set() if seen is None else seen
     if id(value) in seen:
         return
     seen.add(id(value))
     if dataclasses.is_dataclass(value) and not isinstance(value, type):
-        yield value
-        for f in dataclasses.fields(value):
-            yield from _configs(getattr(value, f.name, None), seen)
+        yield where, value
+        items = ((f.name, getattr(value, f.name, None)) for f in dataclasses.fields(value))
     elif isinstance(value, dict):
-        for item in value.values():
-            yield from _configs(item, seen)
+        items = ((str(k), v) for k, v in value.items())
     elif isinstance(value, (list, tuple)):
-        for item in value:
-            yield from _configs(item, seen)
+        items = ((str(i), v) for i, v in enumerate(value))
+    else:
+        return
+    for name, item in items:
+        yield from config_parts(item, f"{where}.{name}" if where else name, seen)
 
 
 def config_problem(config) -> Optional[str]:
     """The first problem of any casa config inside ``config`` (which was built without ``__post_init__``)."""
-    for part in _configs(config):
+    for _, part in config_parts(config):
         check = getattr(type(part), "problem", None)
         if callable(check):
             try:
@@ -219,5 +221,6 @@ def _program() -> str:
     return os.path.basename(sys.argv[0]) if sys.argv and sys.argv[0] else "casa"
 
 
-__all__ = ["CASA_SETTINGS", "FLAG_PREFIX", "SettingsError", "casa_settings_help", "config_problem", "field_docstrings",
-           "first_problem", "flag", "install_one_line_errors", "integer_problem", "number_problem", "refuse_problem"]
+__all__ = ["CASA_SETTINGS", "FLAG_PREFIX", "SettingsError", "casa_settings_help", "config_parts", "config_problem",
+           "field_docstrings", "first_problem", "flag", "install_one_line_errors", "integer_problem", "number_problem",
+           "refuse_problem"]

@@ -96,10 +96,9 @@ class CasaTrainer(Trainer):
             super().setup(test_mode=test_mode)
         except (DataFormatError, UncertaintyCacheError, CheckpointMismatch) as err:
             _fail(err, exit_codes.REFUSED)
-        #: the step after the run's last: its first step (0, or the one after a loaded checkpoint's) + its steps;
-        #: ``casa train --resume`` sets it from the checkpoint (``RUN_END_KEY``) instead
-        self.run_end_step = self._start_step + int(self.config.max_num_iterations)
-        self.show_progress_to(self.run_end_step)
+        # the run ends after its first step (0, or the one after a loaded checkpoint's) + its steps;
+        # ``casa train --resume`` sets the end from the checkpoint (``RUN_END_KEY``) instead
+        self.show_progress_to(self._start_step + int(self.config.max_num_iterations))
         show_loss_in_progress()
         removed = remove_stale_temporaries(self.checkpoint_dir)
         if removed:
@@ -107,10 +106,12 @@ class CasaTrainer(Trainer):
                           f"({', '.join(p.name for p in removed)})")
 
     def show_progress_to(self, end_step: int) -> None:
-        """nerfstudio's progress line (% done, ETA) measures the step against the run's end, not against its number
-        of steps: a run started from a checkpoint at step 300 would show 300 % at once."""
+        """The run ends before ``end_step``: recorded in its checkpoints, and what nerfstudio's progress line (% done,
+        ETA) measures the step against (against the number of steps, a run started from a checkpoint at step 300
+        would show 300 % at once)."""
         from nerfstudio.utils import writer
 
+        #: the step after the run's last one (written into every checkpoint as ``RUN_END_KEY``)
         self.run_end_step = int(end_step)
         writer.GLOBAL_BUFFER["max_iter"] = self.run_end_step
 
@@ -217,10 +218,11 @@ class CasaTrainer(Trainer):
         ``random`` are saved before it, seeded from (the run's seed, the rank, the step) so that an evaluation
         is reproducible, and restored after it, also when it raises. The training therefore draws the same
         numbers (pixels, images, samples) with evaluation on or off, and ends with the same parameters."""
+        from nerfstudio.utils.misc import step_check
+
         config = self.config
-        if not any(size and step % size == 0 and step != 0
-                   for size in (config.steps_per_eval_batch, config.steps_per_eval_image,
-                                config.steps_per_eval_all_images)):
+        if not any(step_check(step, size) for size in (config.steps_per_eval_batch, config.steps_per_eval_image,
+                                                        config.steps_per_eval_all_images)):
             super().eval_iteration(step)  # no evaluation at this step (nerfstudio's step_check): nothing to draw
             return
         with self._evaluation_rng(step):
