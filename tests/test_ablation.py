@@ -200,7 +200,7 @@ def test_every_row_parses_as_a_config():
                 assert getattr(obj, key.split(".")[-1].replace("-", "_")) == value, (name, row["name"], key)
             if row["method"] == "casa-sdf":
                 assert model.saua.schedule in ("uniform", "static-threshold", "inverse-uncertainty", "annealing",
-                                               "early-release")
+                                               "early-release", "mass-preserving", "early-strength")
 
 
 def run_in_this_process(cmd, log, env=None):

@@ -89,7 +89,8 @@ def test_casa_sdf_help_documents_caladt_and_saua(help_outputs):
     text = re.sub(r",\s+", ",", " ".join(out.stdout.replace("│", " ").split()))  # undo the help box's wrapping
     for flag in ("--pipeline.model.caladt.lambda-h", "--pipeline.model.caladt.alpha-h", "--pipeline.model.caladt.tau-0",
                  "--pipeline.model.caladt.tau-1", "--pipeline.model.caladt.signal {curvature,angmf,fixed,constant}",
-                 "--pipeline.model.saua.schedule {annealing,uniform,static-threshold,inverse-uncertainty,early-release}",
+                 "--pipeline.model.saua.schedule {annealing,uniform,static-threshold,inverse-uncertainty,early-release,"
+                 "mass-preserving,early-strength}",
                  "--pipeline.model.saua.sources {both,sem,photo}", "--pipeline.datamanager.uncertainty {auto,on,off}",
                  "--pipeline.model.caladt.xi-constant", "--pipeline.model.saua.lambda-base"):
         assert flag in text, flag

@@ -33,7 +33,8 @@ from torch import Tensor
 
 #: the prior-weight schedules of the paper's SAUA ablation (Table "prior-weighting schedules"); the
 #: paper's method first (the configuration's default); "early-release" is ours (:func:`prior_weight`)
-Schedule = Literal["annealing", "uniform", "static-threshold", "inverse-uncertainty", "early-release"]
+Schedule = Literal["annealing", "uniform", "static-threshold", "inverse-uncertainty", "early-release",
+                   "mass-preserving", "early-strength"]
 SCHEDULES = get_args(Schedule)
 #: the uncertainty sources of the paper's ablation (Table "uncertainty sources"); the method's first
 Source = Literal["both", "sem", "photo"]
@@ -45,8 +46,10 @@ LAMBDA_BASE, ETA, EPS = 0.1, 4.0, 1e-3
 THRESHOLD = 0.5
 #: p of the early-release schedule (ours): the weight at tau = 0 is lambda_base (1 - U_total)^p
 RELEASE_POWER = 2.0
-#: the schedules whose weight decays with tau (lambda_base scales them; 'matched' resolves it)
-ANNEALED = ("annealing", "early-release")
+#: the schedules whose weight decays with tau and that lambda_base scales ('matched' resolves it)
+ANNEALED = ("annealing", "early-release", "early-strength")
+#: the schedules whose weight changes with tau (eta = 0 makes them constant)
+TIME_DECAYED = ANNEALED + ("mass-preserving",)
 
 
 @dataclass(frozen=True)
@@ -59,6 +62,8 @@ class ScheduleConstants:
     eps: float = EPS
     threshold: float = THRESHOLD
     release_power: float = RELEASE_POWER
+    #: U_bar, the mean of U_total over the training pixels: the early-strength schedule's one uncertainty
+    mean_u_total: Optional[float] = None
 
 
 ArrayLike = Union[Tensor, np.ndarray]
@@ -170,6 +175,13 @@ def prior_weight(u_total: Tensor, tau: Union[float, Tensor], schedule: str = "an
     * ``early-release`` (ours): w = lambda_base * (1 - U)^p * exp(-eta * tau / (1 - U + eps)): the paper's
       annealing, already low at tau = 0 where U_total is high (p = ``release_power``), so that a wrong prior is
       not at full strength while the geometry forms
+    * ``mass-preserving`` (ours): w = a(r) / mean_batch(a), a(r) = exp(-eta * tau / (1 - U + eps)): the paper's
+      annealing rescaled at every step so that the mean weight over the batch's prior pixels (the rays of
+      ``u_total``) is MonoSDF's 1. It keeps SAUA's redistribution from uncertain to certain pixels and removes
+      its time decay of the total (lambda_base cancels). Computed as N softmax(log a), finite for any U.
+    * ``early-strength`` (ours): w = lambda_base * exp(-eta * tau / (1 - U_bar + eps)), U_bar = the dataset's
+      mean U_total (``mean_u_total``): the annealing's time decay with no per-pixel uncertainty, the same
+      weight for every pixel (strong early priors, nothing redistributed)
 
     Regimes of the annealing (paper): U -> 0 gives w ~ lambda_base exp(-eta tau), a slow decay
     that keeps reliable regions regularised; U -> 1 gives w ~ lambda_base exp(-eta tau / eps),
@@ -188,7 +200,9 @@ def prior_weight(u_total: Tensor, tau: Union[float, Tensor], schedule: str = "an
     Example (annealing, defaults, tau = 0.5): U = 0 -> 0.1 e^(-2/1.001) = 0.01356;
     U = 0.5 -> 0.1 e^(-2/0.501) = 0.001846; U = 1 -> 0.1 e^(-2000) = 0.
     Example (the others): U = [0.2, 0.7] -> uniform [1, 1], static-threshold [1, 0],
-    inverse-uncertainty [0.8, 0.3].
+    inverse-uncertainty [0.8, 0.3]; mass-preserving at tau = 1, eta = 1, eps = 0: a = [e^-1.25, e^-3.333],
+    w = 2 a / sum(a) = [1.7785, 0.2215]; early-strength with U_bar = 0.5, lambda_base 1, tau = 1, eta = 1,
+    eps = 0: w = [e^-2, e^-2] = [0.1353, 0.1353].
     """
     c = ScheduleConstants(**constants)
     if schedule not in SCHEDULES:
@@ -208,6 +222,13 @@ def prior_weight(u_total: Tensor, tau: Union[float, Tensor], schedule: str = "an
         return (u < c.threshold).to(u.dtype)
     if schedule == "inverse-uncertainty":
         return 1.0 - u
+    if schedule == "mass-preserving":
+        if u.numel() == 0:
+            return u.clone()
+        log_a = (-c.eta * tau_t / (1.0 - u + c.eps)).reshape(-1)
+        return (u.numel() * torch.softmax(log_a, dim=0)).reshape(u.shape)
+    if schedule == "early-strength":
+        u = torch.full_like(u, _mean_u_total(c))
     annealed = c.lambda_base * torch.exp(-c.eta * tau_t / (1.0 - u + c.eps))
     if schedule == "early-release":
         return annealed * (1.0 - u).clamp_min(0.0) ** c.release_power
@@ -224,7 +245,10 @@ def prior_mass(u_total: ArrayLike, schedule: str = "annealing", **constants: flo
       (no time dependence);
     * ``annealing``: int_0^1 lambda_base e^(-eta tau / a) dtau = lambda_base (a / eta) (1 - e^(-eta / a)),
       a = 1 - U + eps (lambda_base when eta = 0);
-    * ``early-release``: the annealing's, times (1 - U)^p.
+    * ``early-release``: the annealing's, times (1 - U)^p;
+    * ``mass-preserving``: 1 (its weights average 1 over every batch);
+    * ``early-strength``: the annealing's at U = U_bar for every pixel (U_bar: ``mean_u_total``, else the mean of
+      ``u_total``).
 
     Args:
         u_total: (...) fused uncertainty of every training pixel (torch or numpy), values in [0, 1].
@@ -241,7 +265,7 @@ def prior_mass(u_total: ArrayLike, schedule: str = "annealing", **constants: flo
         raise ValueError("prior_mass: no pixels")
     if schedule not in SCHEDULES:
         raise ValueError(f"schedule must be one of {SCHEDULES}, got {schedule!r}")
-    if schedule == "uniform":
+    if schedule in ("uniform", "mass-preserving"):
         return 1.0
     if schedule == "static-threshold":
         return float((u < c.threshold).double().mean())
@@ -251,12 +275,14 @@ def prior_mass(u_total: ArrayLike, schedule: str = "annealing", **constants: flo
 
 
 def matched_lambda_base(u_total: ArrayLike, target_mass: float, eta: float = ETA, eps: float = EPS,
-                        schedule: str = "annealing", release_power: float = RELEASE_POWER) -> float:
+                        schedule: str = "annealing", release_power: float = RELEASE_POWER,
+                        mean_u_total: Optional[float] = None) -> float:
     """lambda_base whose annealed schedule (``annealing`` or ``early-release``) has the prior mass ``target_mass``.
 
     M is linear in lambda_base (:func:`prior_mass`), so
     lambda_base = target_mass / mean_r[(a / eta)(1 - e^(-eta / a))], a = 1 - U_total(r) + eps (annealing; times
-    (1 - U)^p inside the mean for early-release). ``--pipeline.model.saua.lambda-base matched`` uses the
+    (1 - U)^p inside the mean for early-release; U = U_bar for early-strength).
+    ``--pipeline.model.saua.lambda-base matched`` uses the
     static-threshold baseline's M, or MonoSDF's M = 1, as the target.
 
     Example: every U = 0, defaults, target 0.5 -> 0.5 / 0.24565 = 2.0354.
@@ -268,7 +294,7 @@ def matched_lambda_base(u_total: ArrayLike, target_mass: float, eta: float = ETA
         raise ValueError("matched_lambda_base: no pixels")
     if not target_mass >= 0:
         raise ValueError(f"target prior mass must be >= 0, got {target_mass}")
-    c = ScheduleConstants(eta=eta, eps=eps, release_power=release_power)
+    c = ScheduleConstants(eta=eta, eps=eps, release_power=release_power, mean_u_total=mean_u_total)
     unit = float(_time_integral(u, schedule, c).mean())
     if not unit > 0:
         raise ValueError(f"matched_lambda_base: the {schedule} schedule has zero mass on these pixels")
@@ -277,6 +303,8 @@ def matched_lambda_base(u_total: ArrayLike, target_mass: float, eta: float = ETA
 
 def _time_integral(u: Tensor, schedule: str, c: ScheduleConstants) -> Tensor:
     """Per pixel, int_0^1 w(r, tau) dtau / lambda_base of an annealed schedule."""
+    if schedule == "early-strength":
+        u = torch.full_like(u, c.mean_u_total if c.mean_u_total is not None else float(u.mean()))
     integral = _annealing_integral(u, c.eta, c.eps)
     if schedule == "early-release":
         integral = integral * (1.0 - u).clamp_min(0.0) ** c.release_power
@@ -289,6 +317,12 @@ def _annealing_integral(u: Tensor, eta: float, eps: float) -> Tensor:
     if eta == 0:
         return torch.ones_like(a)
     return -(a / eta) * torch.expm1(-eta / a)
+
+
+def _mean_u_total(c: ScheduleConstants) -> float:
+    if c.mean_u_total is None:
+        raise ValueError("the early-strength schedule needs mean_u_total, the mean U_total over the training pixels")
+    return float(c.mean_u_total)
 
 
 def _as_float(x) -> Tensor:

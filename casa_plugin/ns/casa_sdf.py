@@ -22,7 +22,7 @@ from torch import Tensor
 
 from nerfstudio.engine.callbacks import TrainingCallback, TrainingCallbackAttributes, TrainingCallbackLocation
 
-from casa_plugin.core.saua import (ANNEALED, EPS, ETA, LAMBDA_BASE, RELEASE_POWER, SCHEDULES, SOURCES, THRESHOLD,
+from casa_plugin.core.saua import (ANNEALED, TIME_DECAYED, EPS, ETA, LAMBDA_BASE, RELEASE_POWER, SCHEDULES, SOURCES, THRESHOLD,
                                    Schedule, Source)
 from casa_plugin.ns.caladt import CaladtConfig, CaladtSDFField, CaladtSDFFieldConfig
 from casa_plugin.ns.keys import PRIOR_WEIGHT, U_PHOTO, U_SEM, U_TOTAL
@@ -44,7 +44,11 @@ class SauaConfig:
     """Prior-weight schedule (the paper's schedule table): 'annealing' w = lambda_base exp(-eta tau / (1 - U_total + eps))
     (Eq. saua); 'uniform' w = 1 (the baseline; needs no caches); 'static-threshold' w = 1[U_total < threshold];
     'inverse-uncertainty' w = 1 - U_total (static, no time decay); 'early-release' (ours) w = lambda_base
-    (1 - U_total)^release-power exp(-eta tau / (1 - U_total + eps)): low from tau = 0 where U_total is high."""
+    (1 - U_total)^release-power exp(-eta tau / (1 - U_total + eps)): low from tau = 0 where U_total is high;
+    'mass-preserving' (ours) the annealing's weights rescaled at every step to mean 1 over the batch's rays (SAUA's
+    redistribution at MonoSDF's prior mass, no early strength; lambda-base unused); 'early-strength' (ours)
+    w = lambda_base exp(-eta tau / (1 - U_bar + eps)), U_bar the dataset's mean U_total (the early strength, no
+    redistribution)."""
     sources: Source = SOURCES[0]
     """Uncertainty sources (the paper's sources table): U_total = max(U_sem, U_photo) ('both'), U_sem or U_photo."""
     lambda_base: Union[float, Literal["matched"]] = "matched"
@@ -81,7 +85,7 @@ class SauaConfig:
         def name(field_name: str) -> str:
             return flag("SauaConfig", field_name)
 
-        annealed = self.schedule in ANNEALED
+        annealed = self.schedule in TIME_DECAYED
         return first_problem(
             None if self.schedule in SCHEDULES else f"{name('schedule')} must be one of {', '.join(SCHEDULES)} "
                                                     f"(got {self.schedule!r})",
@@ -191,6 +195,8 @@ class CasaSDFModel(CasaMonoSDFModel):
         lam = self.config.saua.lambda_base
         #: lambda_base in use: the configured number, or (for 'matched') resolved by setup_saua
         self.lambda_base: Optional[float] = None if lam == "matched" else float(lam)
+        #: U_bar, the mean U_total over the training pixels (setup_saua; the early-strength schedule's uncertainty)
+        self.mean_u_total: Optional[float] = None
         self.prior_mass_record: Optional[Dict] = None
         self.run_dir: Optional[Path] = None
         #: the datamanager's lookup of a camera's SAUA maps (set by setup_saua): None, or camera -> maps or None
@@ -325,17 +331,19 @@ class CasaSDFModel(CasaMonoSDFModel):
             baseline = prior_mass(u_both, "static-threshold", threshold=cfg.threshold)
             mode = "matched" if cfg.lambda_base == "matched" else "set"
             annealed = cfg.schedule in ANNEALED
+            self.mean_u_total = float(u_total.double().mean())
             if mode == "matched" and annealed:
                 target = baseline if cfg.matched_to == "static-threshold" else 1.0
                 self.lambda_base = matched_lambda_base(u_total, target / factor, eta=cfg.eta, eps=cfg.eps,
-                                                       schedule=cfg.schedule, release_power=cfg.release_power)
+                                                       schedule=cfg.schedule, release_power=cfg.release_power,
+                                                       mean_u_total=self.mean_u_total)
             mass = factor * prior_mass(u_total, cfg.schedule, **self._schedule_constants())
             record = {"schedule": cfg.schedule, "sources": cfg.sources, "prior_mass": mass,
                       "baseline_prior_mass": baseline, "relative_to_baseline": mass / baseline if baseline else None,
                       "lambda_base": self.lambda_base,
                       "lambda_base_mode": mode if annealed else "unused",
                       "matched_to": cfg.matched_to if mode == "matched" and annealed else None,
-                      "training_pixels": int(u_total.numel())}
+                      "training_pixels": int(u_total.numel()), "mean_u_total": self.mean_u_total}
         record.update(reduction=cfg.reduction, rays_per_batch=rays, prior_mass_unit="per-ray mean")
         self.prior_mass_record = record
         rel = record["relative_to_baseline"]
@@ -350,7 +358,8 @@ class CasaSDFModel(CasaMonoSDFModel):
         """The keyword constants of core.saua's prior_weight / prior_mass for this run."""
         cfg = self.config.saua
         return {"lambda_base": self.lambda_base if self.lambda_base is not None else LAMBDA_BASE, "eta": cfg.eta,
-                "eps": cfg.eps, "threshold": cfg.threshold, "release_power": cfg.release_power}
+                "eps": cfg.eps, "threshold": cfg.threshold, "release_power": cfg.release_power,
+                "mean_u_total": self.mean_u_total}
 
     def _write_run_json(self, name: str, record: Dict) -> None:
         from nerfstudio.utils import comms
