@@ -7,10 +7,13 @@ Stages (each a subprocess with its own time limit; a failed stage is recorded, t
   tests       the CUDA-capable tests (CASA_TEST_DEVICE=cuda: casa-sdf vs casa-monosdf exactness, SAUA, CALADT)
   paper       the paper recipe (1024 rays, 8x256 MLP, 64+64 samples) for 2,000 steps: s/it and peak CUDA
               memory, beside the paper's 0.226 s/it and 8.93 GB on an RTX 4090
-  caladt      bench/caladt_overhead.py on CUDA (interleaved, allocator peaks): time and memory ratios
+  caladt      bench/caladt_overhead.py on CUDA at the paper recipe (casa-monosdf and casa-sdf interleaved,
+              allocator peaks): time and memory ratios, beside the paper's 4.43 -> 4.05 it/s and 8.93 -> 9.97 GB
+  audit       bench/device_audit.py on CUDA (a tiny synth scene): device-less factories, host syncs per step
   extract     a short CUDA training of the cpu recipe, then `casa extract-mesh` at 512^3, timed
   precompute  `casa precompute --device cuda` (U_photo on the GPU, synthetic kappa), timed
-Writes OUT/gpu_check.json and OUT/gpu_check.md (device named). With --dry-run nothing needs CUDA:
+Writes OUT/gpu_check.json and OUT/gpu_check.md (device named), and on CUDA the rows between the gpu-check markers
+of docs/performance.md. With --dry-run nothing needs CUDA:
 each stage's script and subcommand must exist and parse its arguments (--help), and the test
 selection must collect.
 """
@@ -29,7 +32,10 @@ from pathlib import Path
 from casa_plugin.experiments.stages import budget_flags
 
 ROOT = Path(__file__).resolve().parent.parent
-PAPER_S_PER_IT, PAPER_PEAK_GB = 0.226, 8.93  # the paper's figures (RTX 4090)
+PAPER_S_PER_IT, PAPER_PEAK_GB = 0.226, 8.93  # the paper's figures for MonoSDF (RTX 4090): 4.43 it/s
+PAPER_CASA_S_PER_IT, PAPER_CASA_PEAK_GB = 1 / 4.05, 9.97  # and for CASA-SDF: 4.05 it/s
+PERFORMANCE_MD = ROOT / "docs" / "performance.md"
+MARKERS = ("<!-- gpu-check:start -->", "<!-- gpu-check:end -->")
 CUDA_TESTS = ["tests/test_casa_sdf.py", "-m", "not slow"]
 
 
@@ -51,12 +57,18 @@ def stages(work: Path, steps: int) -> list:
          [sys.executable, "-m", "pytest", "-q", "-p", "no:cacheprovider", "--collect-only", *CUDA_TESTS], 150),
         ("data", _casa("synth", "--output", str(data), "--preset", "room", "--seed", "0", "--force"),
          _casa("synth", "--help"), 120),
+        ("tiny", _casa("synth", "--output", str(work / "tiny"), "--preset", "tiny", "--seed", "0", "--force"),
+         _casa("synth", "--help"), 60),
+        ("tiny-caches", _casa("precompute", "--data", str(work / "tiny"), "--kappa", "synthetic", "--force"),
+         _casa("precompute", "--help"), 60),
         ("paper", _bench("iteration_cost.py", "--data", str(data), "--device", "cuda", "--configs", "paper",
                          "--iters", str(steps), "--warmup", "10", "--json", str(work / "paper.json")),
          _bench("iteration_cost.py", "--help"), 420),
         ("caladt", _bench("caladt_overhead.py", "--data", str(data), "--device", "cuda", "--iters", "40",
-                          "--configs", "cpu,paper-128rays", "--xi-points", "per-sample,lattice"),
+                          "--configs", "paper", "--xi-points", "per-sample,lattice"),
          _bench("caladt_overhead.py", "--help"), 180),
+        ("audit", _bench("device_audit.py", "--data", str(work / "tiny"), "--json", str(work / "audit.json")),
+         _bench("device_audit.py", "--help"), 120),
         ("precompute", _casa("precompute", "--data", str(data), "--kappa", "synthetic", "--device", "cuda", "--force"),
          _casa("precompute", "--help"), 120),
         ("train-short", _casa("train", "--method", "casa-sdf", "--recipe", "cpu", "--data", str(data), "--output-dir",
@@ -99,8 +111,35 @@ def _summary(name: str, stdout: str, work: Path) -> dict:
                 "vs_paper_memory": res["peak_mem_mb"] / 1024 / PAPER_PEAK_GB}
     if name == "caladt":
         m = re.findall(r"time_ratio=([\d.]+) memory_ratio=([\d.]+)", stdout)
-        return {"time_ratio": float(m[-1][0]), "memory_ratio": float(m[-1][1])} if m else {}
+        return {"time_ratio": float(m[-1][0]), "memory_ratio": float(m[-1][1]),
+                "paper_time_ratio": 4.43 / 4.05, "paper_memory_ratio": PAPER_CASA_PEAK_GB / PAPER_PEAK_GB} if m else {}
+    if name == "audit":
+        m = re.search(r"device-less tensor factories in casa_plugin: (\d+); host syncs per step \(non-logging\): "
+                      r"(\d+); bf16 autocast step: (\w+)", stdout)
+        return {"K": int(m.group(1)), "S": int(m.group(2)), "bf16": m.group(3)} if m else {}
     return {}
+
+
+def performance_rows(report: dict) -> str:
+    """The CUDA rows of docs/performance.md, from a real (not dry) run."""
+    lines = [MARKERS[0], f"Measured by `bash bench/gpu_check.sh` on {report['device']}, torch {report['torch']}:", "",
+             "| stage | ok | seconds | figures |", "|---|---|---|---|"]
+    for rec in report["stages"]:
+        figures = ", ".join(f"{k} {v:.3f}" if isinstance(v, float) else f"{k} {v}" for k, v in rec.items()
+                            if k not in ("stage", "ok", "returncode", "seconds", "command", "tail"))
+        lines.append(f"| {rec['stage']} | {'yes' if rec['ok'] else 'NO'} | {rec['seconds']} | {figures} |")
+    lines.append(MARKERS[1])
+    return "\n".join(lines)
+
+
+def write_performance_rows(report: dict, path: Path = PERFORMANCE_MD) -> bool:
+    """Replace the text between the gpu-check markers of ``path``; False when the markers are missing."""
+    text = path.read_text()
+    start, end = text.find(MARKERS[0]), text.find(MARKERS[1])
+    if start < 0 or end < start:
+        return False
+    path.write_text(text[:start] + performance_rows(report) + text[end + len(MARKERS[1]):])
+    return True
 
 
 def main() -> int:
@@ -152,8 +191,11 @@ def main() -> int:
         figures = ", ".join(f"{k} {v:.3f}" if isinstance(v, float) else f"{k} {v}" for k, v in rec.items()
                             if k not in ("stage", "ok", "returncode", "seconds", "command", "tail"))
         lines.append(f"| {rec['stage']} | {'yes' if rec['ok'] else 'NO'} | {rec['seconds']} | {figures} |")
-    lines += ["", f"Paper (RTX 4090): {PAPER_S_PER_IT} s/it, {PAPER_PEAK_GB} GB peak for the paper recipe."]
+    lines += ["", f"Paper (RTX 4090), paper recipe: MonoSDF {PAPER_S_PER_IT} s/it (4.43 it/s), {PAPER_PEAK_GB} GB "
+              f"peak; CASA-SDF 4.05 it/s, {PAPER_CASA_PEAK_GB} GB."]
     (args.out / "gpu_check.md").write_text("\n".join(lines) + "\n")
+    if not args.dry_run and not write_performance_rows(report):
+        print(f"gpu_check: no gpu-check markers in {PERFORMANCE_MD}; its CUDA rows were not written", flush=True)
     return 0 if all(r["ok"] for r in report["stages"]) else 1
 
 

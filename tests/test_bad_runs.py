@@ -268,9 +268,18 @@ def test_non_finite_gradient_is_named(tmp_path):
     from casa_plugin.ns.trainer import NonFiniteTrainingError
 
     trainer = _fake_trainer(tmp_path, float("inf"))
+    trainer.mixed_precision = False
     with pytest.raises(NonFiniteTrainingError, match=r"non-finite gradient at step 7 .*first: weight.*rgb_loss = 0.5"):
-        trainer._check_gradients(7, {"rgb_loss": torch.tensor(0.5)})
-    _fake_trainer(tmp_path, 1.0)._check_gradients(7, {"rgb_loss": torch.tensor(0.5)})  # finite: no error
+        trainer._check_finite(7, {"rgb_loss": torch.tensor(0.5)})
+    # a non-finite loss is named first, whatever the gradients
+    with pytest.raises(NonFiniteTrainingError, match=r"non-finite loss at step 7: eikonal_loss = nan"):
+        trainer._check_finite(7, {"rgb_loss": torch.tensor(0.5), "eikonal_loss": torch.tensor(float("nan"))})
+    finite = _fake_trainer(tmp_path, 1.0)
+    finite.mixed_precision = False
+    finite._check_finite(7, {"rgb_loss": torch.tensor(0.5)})  # finite: no error
+    # under mixed precision the scaler owns non-finite gradients (it skips the step): only the losses are checked
+    trainer.mixed_precision = True
+    trainer._check_finite(7, {"rgb_loss": torch.tensor(0.5)})
 
 
 def test_checkpoint_write_is_atomic_and_never_non_finite(tmp_path, monkeypatch):

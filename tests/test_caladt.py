@@ -191,6 +191,20 @@ def test_normals_without_graph_match_autograd_normals():
     assert torch.allclose(n, torch.nn.functional.normalize(g, dim=-1), atol=1e-6)
 
 
+def test_normals_at_the_origin_are_finite_and_those_beside_it():
+    """The contraction's norm has a 0/0 gradient at x = 0 exactly: the origin is queried NORMAL_NUDGE away, every
+    other point where it is."""
+    from casa_plugin.ns.caladt import NORMAL_NUDGE
+
+    field = small_caladt_field()
+    x = torch.tensor([[0.0, 0.0, 0.0], [0.1, -0.2, 0.05]])
+    n = field.normals_no_graph(x)
+    assert torch.isfinite(n).all()
+    nudged = field.normals_no_graph(torch.full((1, 3), NORMAL_NUDGE))
+    torch.testing.assert_close(n[:1], nudged)
+    torch.testing.assert_close(n[1:], field.normals_no_graph(x[1:]))
+
+
 def test_per_ray_xi_uses_the_sample_closest_to_the_surface():
     sdf_fn, normal = sphere([0.0, 0.0, 0.0], 0.2)
     # 2 rays x 3 samples along +x through the sphere surface at x = 0.2; ray 2 is far away
@@ -338,9 +352,10 @@ def test_lattice_hands_each_missing_corner_the_mean_normal_of_its_samples():
 
 
 def test_deferred_filling_computes_the_queued_corners_in_one_call_at_the_fill_step():
-    """fill_every 3: after the lattice's first lookup (computed at once), training lookups at steps 1 and 2 queue
-    the unfilled corners, which count as 0 meanwhile; step 3 computes all of them in one call, after which every
-    lookup equals an immediately filled lattice's."""
+    """fill_every 3: after the lattice's first lookup (computed at once), training lookups at steps 1 to 3 queue
+    the unfilled corners, which count as 0 meanwhile; the end of step 3 (the trainer's step-end read hands the
+    queue's size over) computes all of them in one call, after which every lookup equals an immediately filled
+    lattice's."""
     calls = []
 
     def xi(corners, frames):
@@ -356,20 +371,44 @@ def test_deferred_filling_computes_the_queued_corners_in_one_call_at_the_fill_st
     lattice.lookup(c, xi, normals, defer=True)  # the lattice's first lookup: computed at once
     assert calls == [8]
     assert lattice.lookup(a, xi, normals, defer=True).tolist() == [pytest.approx(0.075)]  # 2 of 8 corners known
+    assert not lattice.due
     lattice.begin_step(2)
     lattice.lookup(b, xi, normals, defer=True)
     assert calls == [8] and lattice.pending == 12 and len(lattice) == 8  # 6 + 6 queued entries
     lattice.begin_step(3)
     both = torch.cat([a, b])
+    queued_value = lattice.lookup(both, xi, torch.cat([normals, normals]), defer=True)
+    assert calls == [8] and lattice.due  # still queued during the fill step
+    assert int(lattice.queued_count()) == 11  # the two cells' corners not known yet
+    lattice.fill_queued(count=11)  # the step's end
+    assert calls == [8, 11] and lattice.pending == 0 and int(lattice.queued_count()) == 0
     value = lattice.lookup(both, xi, torch.cat([normals, normals]), defer=True)
-    assert calls == [8, 11] and lattice.pending == 0  # the two cells' corners not known yet, in one call
     immediate = XiLattice(-1.0, 1.0, resolution=2, refresh_every=100)
     assert torch.allclose(value, immediate.lookup(both, xi, torch.cat([normals, normals])))
+    assert not torch.allclose(queued_value, value)
     # not deferred (a render, an evaluation): computed at once whatever the step
     calls.clear()
     lattice.begin_step(4)
     lattice.lookup(torch.tensor([[-0.9, 0.9, -0.9]]), xi, normals)
     assert calls == [4]
+
+
+def test_only_the_near_samples_corners_are_queued():
+    calls = []
+
+    def xi(corners, frames):
+        calls.append(len(corners))
+        return torch.ones(len(corners))
+
+    lattice = XiLattice(-1.0, 1.0, resolution=4, refresh_every=100, fill_every=2)
+    points = torch.tensor([[0.1, 0.1, 0.1], [-0.9, -0.9, -0.9]])
+    normals = torch.tensor([[0.0, 0.0, 1.0], [0.0, 0.0, 1.0]])
+    lattice.lookup(points, xi, normals, near=torch.tensor([True, False]))  # at once: the near sample's cell only
+    assert calls == [8] and len(lattice) == 8
+    lattice.begin_step(2)
+    later = torch.tensor([[0.6, 0.6, 0.6], [-0.9, -0.9, -0.9]])
+    lattice.lookup(later, xi, normals, defer=True, near=torch.tensor([False, True]))
+    assert calls == [8] and int(lattice.queued_count()) == 8  # the far sample's cell now; the other's not queued
 
 
 def test_a_refreshed_corner_keeps_its_value_until_the_fill_step_and_the_queue_survives_a_checkpoint():
@@ -389,10 +428,13 @@ def test_a_refreshed_corner_keeps_its_value_until_the_fill_step_and_the_queue_su
     state = lattice.state_dict()
     restored = XiLattice(-1.0, 1.0, resolution=2, refresh_every=10, fill_every=4)
     assert restored.load_state_dict(state) and restored.pending == lattice.pending == 8
+    torch.testing.assert_close(restored.frame_sums, lattice.frame_sums)
     for lat in (lattice, restored):
         lat.begin_step(11)
         assert lat.lookup(pts, xi, normals, defer=True).tolist() == [1.0]
         lat.begin_step(12)
+        assert lat.lookup(pts, xi, normals, defer=True).tolist() == [1.0]  # queued until the fill step's end
+        lat.fill_queued(count=int(lat.queued_count()))
         assert lat.lookup(pts, xi, normals, defer=True).tolist() == [0.5]  # recomputed at the fill step
 
 

@@ -242,6 +242,9 @@ def test_bench_never_imports_the_command_line_modules():
 BENCH_EXCEPTIONS: Set[Tuple[str, str]] = {
     # the GPU check dry-runs the `casa` commands it will run: it checks the command line itself
     ("bench.gpu_check", "casa_plugin.cli"),
+    # the device audit runs `casa train` and `casa extract-mesh` in its own process, under its torch function mode:
+    # what it audits is the command users run
+    ("bench.device_audit", "casa_plugin.cli"),
 }
 
 

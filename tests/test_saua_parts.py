@@ -49,8 +49,9 @@ def test_early_strength_by_hand():
     torch.testing.assert_close(w, torch.full((2,), math.exp(-2.0)))
     w0 = prior_weight(u, 0.0, "early-strength", lambda_base=3.0, mean_u_total=0.5)
     torch.testing.assert_close(w0, torch.full((2,), 3.0))
-    with pytest.raises(ValueError, match="mean_u_total"):
-        prior_weight(u, 0.5, "early-strength")
+    # without the dataset's U_bar, the mean of the pixels given (here 0.45)
+    torch.testing.assert_close(prior_weight(u, 1.0, "early-strength", eta=1.0, eps=0.0),
+                               torch.full((2,), 0.1 * math.exp(-1.0 / 0.55)))
 
 
 def test_early_strength_mass_and_matching():

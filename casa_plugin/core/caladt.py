@@ -202,8 +202,9 @@ class PerSampleXi:
                  normal_fn: Callable[[Tensor], Tensor], delta: float, xi_of: XiOf) -> Tensor:
         """(N,) xi: xi_of(|H_est|) at the near samples (``near``, (N,) bool), 0 elsewhere."""
         xi = torch.zeros_like(sdf)
-        if bool(near.any()):
-            xi[near] = xi_of(curvature_proxy(points[near], normals[near], normal_fn, delta))
+        index = near.nonzero().reshape(-1)  # the training step's one compaction: |H_est| costs 2 normal queries each
+        if index.numel():
+            xi[index] = xi_of(curvature_proxy(points[index], normals[index], normal_fn, delta))
         return xi
 
 
@@ -222,10 +223,11 @@ class PerRayXi:
         abs_sdf = torch.where(near, sdf.abs(), torch.full_like(sdf, float("inf"))).reshape(self.rays, self.samples)
         closest = abs_sdf.argmin(dim=1)
         has_near = torch.isfinite(abs_sdf.gather(1, closest[:, None])[:, 0])
-        if bool(has_near.any()):
-            flat = (torch.arange(self.rays, device=sdf.device) * self.samples + closest)[has_near]
+        rays = has_near.nonzero().reshape(-1)  # one compaction, as the per-sample xi's
+        if rays.numel():
+            flat = rays * self.samples + closest[rays]
             xi_ray = torch.zeros(self.rays, dtype=sdf.dtype, device=sdf.device)
-            xi_ray[has_near] = xi_of(curvature_proxy(points[flat], normals[flat], normal_fn, delta))
+            xi_ray[rays] = xi_of(curvature_proxy(points[flat], normals[flat], normal_fn, delta))
             xi = torch.where(near, xi_ray[:, None].expand(self.rays, self.samples).reshape(-1), xi)
         return xi
 
@@ -241,15 +243,15 @@ class LatticeXi:
 
     def __call__(self, points: Tensor, normals: Tensor, sdf: Tensor, near: Tensor,
                  normal_fn: Callable[[Tensor], Tensor], delta: float, xi_of: XiOf) -> Tensor:
-        xi = torch.zeros_like(sdf)
-        if bool(near.any()):
-            def exact(p: Tensor, frames: Optional[Tensor] = None) -> Tensor:
-                if frames is None:  # (a state restored without its queue's frames) the corners' own normals
-                    return xi_of(curvature_proxy(p, normal_fn(p), normal_fn, delta))
-                return xi_of(curvature_proxy_framed(p, frames, normal_fn, delta))
+        def exact(p: Tensor, frames: Optional[Tensor] = None) -> Tensor:
+            if frames is None:  # (a state restored without its queue's frames) the corners' own normals
+                return xi_of(curvature_proxy(p, normal_fn(p), normal_fn, delta))
+            return xi_of(curvature_proxy_framed(p, frames, normal_fn, delta))
 
-            xi[near] = self.lattice.lookup(points[near], exact, normals[near], defer=self.defer)
-        return xi
+        # every sample is looked up (trilinear weights are cheap) and only the near ones kept, so that no host read
+        # selects them; only the near samples' corners are computed
+        looked_up = self.lattice.lookup(points, exact, normals, defer=self.defer, near=near)
+        return torch.where(near, looked_up.to(sdf.dtype), torch.zeros_like(sdf))
 
 
 XiPoints = Union[PerSampleXi, PerRayXi, LatticeXi]

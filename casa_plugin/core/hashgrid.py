@@ -48,7 +48,7 @@ def level_scalings(num_levels: int, min_res: int, max_res: int) -> Tensor:
     integer range, then floored), so the float32 values, and hence every point's cell,
     are the host's.
     """
-    levels = torch.arange(num_levels)
+    levels = torch.arange(num_levels, device="cpu")  # host-side constants, moved per device by the grid
     growth = np.exp((np.log(max_res) - np.log(min_res)) / (num_levels - 1)) if num_levels > 1 else 1
     return torch.floor(min_res * growth**levels)
 
@@ -198,10 +198,11 @@ class HashGrid(nn.Module):
         self.hash_table_size = 2**log2_hashmap_size
         # plain attributes, not buffers: as in the host, the state dict is the table alone
         self._scalings = level_scalings(num_levels, min_res, max_res)
-        self._level_offsets = torch.arange(num_levels) * self.hash_table_size
-        self._primes = torch.tensor(HASH_PRIMES, dtype=torch.int64)
+        self._level_offsets = torch.arange(num_levels, device="cpu") * self.hash_table_size
+        self._primes = torch.tensor(HASH_PRIMES, dtype=torch.int64, device="cpu")
         self._constants: dict = {}
-        table = torch.rand(size=(self.hash_table_size * num_levels, features_per_level)) * 2 - 1
+        # built on the host like every nn.Module's parameters (the host's initialisation stream), moved by .to()
+        table = torch.rand(size=(self.hash_table_size * num_levels, features_per_level), device="cpu") * 2 - 1
         table *= hash_init_scale
         self.hash_table = nn.Parameter(table)
 

@@ -61,9 +61,17 @@ def normal_loss_cosine(normal_pred: Tensor, normal_prior: Tensor) -> Tensor:
 
 
 def _group_ids(image_ids: Tensor) -> Tuple[Tensor, int]:
-    """Map arbitrary image indices (R,) to contiguous group ids 0..G-1."""
-    uniq, inverse = torch.unique(image_ids, return_inverse=True)
-    return inverse, int(uniq.numel())
+    """Map arbitrary image indices (R,) to contiguous group ids 0..G-1, numbered in increasing image index (as
+    ``torch.unique``'s inverse), and R: a bound on G that needs no host sync (the per-group buffers get R entries;
+    those past G stay empty and are never gathered).
+
+    Example: image_ids [7, 3, 7, 9] -> groups [1, 0, 1, 2], bound 4."""
+    ids = image_ids.reshape(-1)
+    sorted_ids, order = torch.sort(ids, stable=True)
+    starts_group = torch.zeros_like(sorted_ids, dtype=torch.long)
+    starts_group[1:] = (sorted_ids[1:] != sorted_ids[:-1]).long()
+    groups = torch.empty_like(starts_group).scatter_(0, order, torch.cumsum(starts_group, 0))
+    return groups, int(ids.numel())
 
 
 def per_image_scale_shift(pred: Tensor, target: Tensor, image_ids: Tensor) -> Tuple[Tensor, Tensor]:

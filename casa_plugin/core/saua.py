@@ -181,7 +181,8 @@ def prior_weight(u_total: Tensor, tau: Union[float, Tensor], schedule: str = "an
       its time decay of the total (lambda_base cancels). Computed as N softmax(log a), finite for any U.
     * ``early-strength`` (ours): w = lambda_base * exp(-eta * tau / (1 - U_bar + eps)), U_bar = the dataset's
       mean U_total (``mean_u_total``): the annealing's time decay with no per-pixel uncertainty, the same
-      weight for every pixel (strong early priors, nothing redistributed)
+      weight for every pixel (strong early priors, nothing redistributed); without ``mean_u_total``, U_bar is the
+      mean of ``u_total`` (training passes the dataset's)
 
     Regimes of the annealing (paper): U -> 0 gives w ~ lambda_base exp(-eta tau), a slow decay
     that keeps reliable regions regularised; U -> 1 gives w ~ lambda_base exp(-eta tau / eps),
@@ -228,7 +229,7 @@ def prior_weight(u_total: Tensor, tau: Union[float, Tensor], schedule: str = "an
         log_a = (-c.eta * tau_t / (1.0 - u + c.eps)).reshape(-1)
         return (u.numel() * torch.softmax(log_a, dim=0)).reshape(u.shape)
     if schedule == "early-strength":
-        u = torch.full_like(u, _mean_u_total(c))
+        u = torch.full_like(u, c.mean_u_total if c.mean_u_total is not None else float(u.double().mean()))
     annealed = c.lambda_base * torch.exp(-c.eta * tau_t / (1.0 - u + c.eps))
     if schedule == "early-release":
         return annealed * (1.0 - u).clamp_min(0.0) ** c.release_power
@@ -317,12 +318,6 @@ def _annealing_integral(u: Tensor, eta: float, eps: float) -> Tensor:
     if eta == 0:
         return torch.ones_like(a)
     return -(a / eta) * torch.expm1(-eta / a)
-
-
-def _mean_u_total(c: ScheduleConstants) -> float:
-    if c.mean_u_total is None:
-        raise ValueError("the early-strength schedule needs mean_u_total, the mean U_total over the training pixels")
-    return float(c.mean_u_total)
 
 
 def _as_float(x) -> Tensor:

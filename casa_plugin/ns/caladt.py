@@ -88,8 +88,9 @@ class CaladtConfig:
     (bench/caladt_overhead.py measures what a refresh interval amortises)."""
     lattice_fill_every: int = 4
     """'lattice', in training: the corners that steps find not yet computed are queued and computed together,
-    in one normal query, every this many steps; meanwhile a queued corner keeps its value from before the last
-    refresh, or 0 if it never had one (1 = at once, every step; renders and evaluation always compute at once)."""
+    in one normal query, at the end of every this-many-th step (their number read with the step's one host read);
+    meanwhile a queued corner keeps its value from before the last refresh, or 0 if it never had one (1 = at the
+    end of every step; renders and evaluation always compute at once)."""
     radius: Optional[float] = None
     """R, radius of the scene's bounding sphere in the field frame; None = the dataset's scene_box radius
     (meta_data.json scene_box.radius), else the half-diagonal of the scene box."""
@@ -135,8 +136,15 @@ class CaladtSDFFieldConfig(CasaSDFFieldConfig):
 
 #: the field's checkpoint entry (beside "pipeline"): XiLattice.state_dict()
 XI_LATTICE_KEY = "caladt_xi_lattice"
+#: the step-end read's key for the xi lattice's queued corners (step_end_reads)
+XI_LATTICE_QUEUED = "caladt_xi_lattice_queued"
 #: the field's checkpoint entry of the 'quantile' xi scale's running quantile
 XI_SCALE_KEY = "caladt_xi_scale"
+
+
+def _float32(like: Tensor):
+    """Autocast off on ``like``'s device: what runs inside computes in the dtype of its inputs (float32 here)."""
+    return torch.autocast(device_type=like.device.type, enabled=False)
 
 
 class CaladtSDFField(CasaSDFField):
@@ -202,6 +210,21 @@ class CaladtSDFField(CasaSDFField):
             warnings.warn("casa: the checkpoint's xi lattice has another resolution, scene box or refresh period "
                           "than this run's; it starts empty and is refilled from the loaded field")
 
+    def step_end_reads(self) -> Dict[str, Tensor]:
+        """What the training step's one host read should carry for this field (casa_plugin.ns.step_end): at the xi
+        lattice's fill steps, the number of corners queued since the last fill."""
+        lattice = self.xi_lattice
+        if lattice is not None and lattice.due and lattice.has_queue:
+            return {XI_LATTICE_QUEUED: lattice.queued_count()}
+        return {}
+
+    def after_step_read(self, values: Dict[str, float]) -> None:
+        """The numbers of :meth:`step_end_reads`, read: the lattice computes its queued corners (exactly that many,
+        from the field as the step left it)."""
+        if XI_LATTICE_QUEUED in values and self.xi_lattice is not None:
+            with torch.no_grad():
+                self.xi_lattice.fill_queued(count=int(values[XI_LATTICE_QUEUED]))
+
     def set_step(self, step: int) -> None:
         """The training step (the xi lattice's refresh period follows it)."""
         if self.xi_lattice is not None:
@@ -245,7 +268,7 @@ class CaladtSDFField(CasaSDFField):
 
     def _accumulate_xi(self, sdf: Tensor, xi: Tensor) -> None:
         near = sdf.reshape(-1).abs() < self.caladt_band
-        total, count = xi[near].double().sum(), near.sum()
+        total, count = torch.where(near, xi.reshape(-1), 0.0).double().sum(), near.sum()  # no host sync
         self._xi_sum = total if self._xi_sum is None else self._xi_sum + total
         self._xi_count = count if self._xi_count is None else self._xi_count + count
 
@@ -274,8 +297,8 @@ class CaladtSDFField(CasaSDFField):
 
         The host's scene contraction takes a norm of x, whose autograd gradient is 0/0 = NaN at exactly
         x = 0 (the contraction is the identity there). Random samples never sit on it, but the xi
-        lattice has a corner at the origin of a symmetric scene box: points whose gradient is not
-        finite are queried again NORMAL_NUDGE away (the normal is continuous there)."""
+        lattice has a corner at the origin of a symmetric scene box: points exactly at x = 0 are queried
+        NORMAL_NUDGE away (the normal is continuous there)."""
         def gradient(x: Tensor) -> Tensor:
             with torch.enable_grad():
                 x = x.detach().requires_grad_(True)
@@ -283,18 +306,21 @@ class CaladtSDFField(CasaSDFField):
                 (grad,) = torch.autograd.grad(sdf.sum(), x, create_graph=False)
             return grad.detach()
 
-        grad = gradient(points)
-        bad = ~torch.isfinite(grad).all(dim=-1)
-        if bool(bad.any()):
-            grad[bad] = gradient(points[bad] + NORMAL_NUDGE)
+        # the contraction's 0/0 is at x = 0 exactly: such points are queried NORMAL_NUDGE away from the start, with
+        # no read of the gradient on the host (a check-and-retry would be one host sync per step)
+        at_origin = (points == 0).all(dim=-1, keepdim=True)
+        grad = gradient(torch.where(at_origin, points + NORMAL_NUDGE, points))
         return torch.nn.functional.normalize(grad, dim=-1)
 
     def modulation(self, ray_samples: RaySamples, sdf: Tensor, gradients: Tensor) -> Tensor:
-        """Psi_H per sample, shape like ``sdf`` (..., 1); a constant for autograd."""
+        """Psi_H per sample, shape like ``sdf`` (..., 1); a constant for autograd. Computed in float32 whatever
+        autocast says (mixed precision): |H_est| is a finite difference of unit normals over delta = 0.01 R, a
+        difference of about 1 % that bfloat16's 8-bit mantissa (0.4 % steps) would mostly lose."""
         cfg = self.caladt
-        with torch.no_grad():
-            points = ray_samples.frustums.get_start_positions().reshape(-1, 3)
-            normals = torch.nn.functional.normalize(gradients.detach().reshape(-1, 3), dim=-1)
+        with torch.no_grad(), _float32(sdf):
+            points = ray_samples.frustums.get_start_positions().reshape(-1, 3).float()
+            sdf = sdf.float()
+            normals = torch.nn.functional.normalize(gradients.detach().reshape(-1, 3).float(), dim=-1)
             xi_signal = None
             if cfg.signal == "angmf":
                 xi_signal = self._u_sem_signal(ray_samples, sdf.numel(), sdf)
@@ -315,8 +341,12 @@ class CaladtSDFField(CasaSDFField):
     def display_xi(self, ray_samples: RaySamples, sdf: Tensor, gradients: Tensor) -> Tensor:
         """xi per sample for a render while the modulation is off (gate closed): the same formula with the gate
         open, evaluated exactly (never through the lattice, whose cache training reads)."""
+        with _float32(sdf):
+            return self._display_xi(ray_samples, sdf.float(), gradients.float())
+
+    def _display_xi(self, ray_samples: RaySamples, sdf: Tensor, gradients: Tensor) -> Tensor:
         cfg = self.caladt
-        points = ray_samples.frustums.get_start_positions().reshape(-1, 3)
+        points = ray_samples.frustums.get_start_positions().reshape(-1, 3).float()
         normals = torch.nn.functional.normalize(gradients.detach().reshape(-1, 3), dim=-1)
         xi_signal = self._u_sem_signal(ray_samples, sdf.numel(), sdf) if cfg.signal == "angmf" else None
         _, xi = caladt_modulation(points, sdf.detach(), normals, self.normals_no_graph, band=self.caladt_band,

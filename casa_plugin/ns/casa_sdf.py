@@ -292,6 +292,13 @@ class CasaSDFModel(CasaMonoSDFModel):
 
     # ------------------------------------------------------------------ SAUA
 
+    def step_end_reads(self) -> Dict[str, Tensor]:
+        """The model's part of the training step's one host read (casa_plugin.ns.step_end): the field's."""
+        return self.field.step_end_reads()
+
+    def after_step_read(self, values: Dict[str, float]) -> None:
+        self.field.after_step_read(values)
+
     def prior_reduction(self) -> str:
         return self.config.saua.reduction
 
@@ -420,16 +427,18 @@ class CasaSDFModel(CasaMonoSDFModel):
         if self.training:
             metrics["caladt_gate"] = self.field.gate
             metrics["tau"] = self.training_progress.tau
+            # 0-d tensors, not numbers: nerfstudio reads the metrics only at its logging steps, so no host sync here
             if U_SEM in batch and U_PHOTO in batch:  # how many rays of the step see pixels whose prior is unreliable
-                metrics["saua_rays_high_u"] = int((torch.maximum(batch[U_SEM], batch[U_PHOTO]) >= 0.5).sum())
+                metrics["saua_rays_high_u"] = (torch.maximum(batch[U_SEM], batch[U_PHOTO]) >= 0.5).sum()
             weights = getattr(self, "last_prior_weights", None)
             if weights is not None:
-                metrics["saua_w_prior_mean"] = float(weights.mean())
+                metrics["saua_w_prior_mean"] = weights.mean()
                 u_total = self.last_u_total
                 for lo, hi in zip(WEIGHT_BINS[:-1], WEIGHT_BINS[1:]):  # where the prior's weight goes, by U_total
                     inside = (u_total >= lo) & ((u_total < hi) if hi < 1.0 else (u_total <= hi))
-                    if bool(inside.any()):
-                        metrics[f"saua_w_prior_mean_u{lo:.2f}-{hi:.2f}"] = float(weights[inside].mean())
+                    # the mean over the bin's rays; NaN (a gap in TensorBoard) for a bin no ray of the step fell in
+                    metrics[f"saua_w_prior_mean_u{lo:.2f}-{hi:.2f}"] = (
+                        torch.where(inside, weights, 0.0).sum() / inside.sum())
             if self.prior_mass_record is not None:
                 metrics["saua_prior_mass"] = self.prior_mass_record["prior_mass"]
                 if self.lambda_base is not None:

@@ -34,6 +34,10 @@ from casa_plugin.dataset.validate import DataFormatError, dataset_path, load_pri
 from casa_plugin.ns.keys import PRIOR_MASK
 from casa_plugin.ns.settings import flag, number_problem, refuse_problem
 
+#: the dataparser's outputs and the pixel sampler's draws live on the host by nerfstudio's design (the datamanager
+#: moves cameras and batches to the model's device); named so, not left to torch's default device
+HOST = "cpu"
+
 
 @dataclass
 class CasaDataParserConfig(DataParserConfig):
@@ -87,16 +91,17 @@ class CasaDataParser(DataParser):
         intr = np.stack([homogeneous_intrinsics(f["intrinsics"]) for f in frames])
 
         cameras = Cameras(
-            fx=torch.tensor(intr[:, 0, 0], dtype=torch.float32)[:, None],
-            fy=torch.tensor(intr[:, 1, 1], dtype=torch.float32)[:, None],
-            cx=torch.tensor(intr[:, 0, 2], dtype=torch.float32)[:, None],
-            cy=torch.tensor(intr[:, 1, 2], dtype=torch.float32)[:, None],
+            fx=torch.tensor(intr[:, 0, 0], dtype=torch.float32, device=HOST)[:, None],
+            fy=torch.tensor(intr[:, 1, 1], dtype=torch.float32, device=HOST)[:, None],
+            cx=torch.tensor(intr[:, 0, 2], dtype=torch.float32, device=HOST)[:, None],
+            cy=torch.tensor(intr[:, 1, 2], dtype=torch.float32, device=HOST)[:, None],
             height=int(meta["height"]),
             width=int(meta["width"]),
-            camera_to_worlds=torch.tensor(c2w_gl[:, :3, :4], dtype=torch.float32),
+            camera_to_worlds=torch.tensor(c2w_gl[:, :3, :4], dtype=torch.float32, device=HOST),
             camera_type=CameraType.PERSPECTIVE,
         )
-        aabb = torch.tensor(meta["scene_box"].get("aabb", [[-1, -1, -1], [1, 1, 1]]), dtype=torch.float32) * scale
+        aabb = torch.tensor(meta["scene_box"].get("aabb", [[-1, -1, -1], [1, 1, 1]]), dtype=torch.float32,
+                            device=HOST) * scale
         has_sensor = self.config.include_sensor_depth and all("sensor_depth_path" in f for f in frames)
 
         def paths(key: str) -> Optional[List[Path]]:
@@ -109,7 +114,7 @@ class CasaDataParser(DataParser):
             image_filenames=[dataset_path(data_dir, f["rgb_path"], "rgb_path", True) for f in frames],
             cameras=cameras,
             scene_box=SceneBox(aabb=aabb),
-            dataparser_transform=torch.eye(4)[:3, :],
+            dataparser_transform=torch.eye(4, device=HOST)[:3, :],
             dataparser_scale=scale,
             metadata={
                 "depth_filenames": paths("mono_depth_path") if self.config.include_mono_prior else None,
@@ -118,7 +123,7 @@ class CasaDataParser(DataParser):
                 "prior_mask_filenames": paths("foreground_mask") if self.config.include_prior_mask else None,
                 "kappa_filenames": paths("kappa_path"),
                 # rotations of the OpenCV camera frames, for rotating camera-frame normal priors
-                "camera_rotations_opencv": torch.tensor(c2w_opencv[:, :3, :3], dtype=torch.float32),
+                "camera_rotations_opencv": torch.tensor(c2w_opencv[:, :3, :3], dtype=torch.float32, device=HOST),
                 "worldtogt": worldtogt.tolist(),
                 "image_indices": indices,
                 "pairs": read_pairs(data_dir, meta, allow_external_paths=self.config.allow_external_paths),
@@ -265,12 +270,12 @@ class SingleImagePixelSampler(PixelSampler):
         mask: Optional[Tensor] = None,
         device: Union[torch.device, str] = "cpu",
     ) -> Tensor:
-        image = int(torch.randint(0, num_images, (1,)).item())
+        image = int(torch.randint(0, num_images, (1,), device=HOST).item())  # the host's stream, as nerfstudio's
         guided = self._guided_count(batch_size)
         self.last_weights, self.last_high_u = None, None
         if isinstance(mask, torch.Tensor) and not self.config.ignore_mask:
             nonzero = torch.nonzero(mask[image, ..., 0], as_tuple=False)
-            chosen = torch.tensor(random.choices(range(len(nonzero)), k=batch_size))
+            chosen = torch.tensor(random.choices(range(len(nonzero)), k=batch_size), device=nonzero.device)
             yx = nonzero[chosen].to(device)
         elif guided == 0:
             yx = (torch.rand((batch_size, 2), device=device)

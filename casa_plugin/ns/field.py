@@ -72,6 +72,23 @@ def tcnn_available() -> bool:
     return bool(TCNN_EXISTS)
 
 
+_SAID: set = set()
+
+
+def _say_grid_backend(use_tcnn: bool, requested: str) -> None:
+    """Print the hash grid's backend once per process and choice (training, evaluation and extraction build a
+    field each)."""
+    key = (use_tcnn, requested)
+    if key in _SAID:
+        return
+    _SAID.add(key)
+    if use_tcnn:
+        print(f"casa: hash grid: tinycudann (grid-implementation {requested})", flush=True)
+    else:
+        why = "tinycudann is not importable" if requested == "auto" else "grid-implementation torch"
+        print(f"casa: hash grid: pure PyTorch ({why})", flush=True)
+
+
 @dataclass
 class CasaSDFFieldConfig(SDFFieldConfig):
     """SDF field of casa-sdf (MonoSDF / CASA-SDF paper architecture by default).
@@ -139,6 +156,7 @@ class CasaSDFField(SDFField):
                 "use --pipeline.model.sdf-field.grid-implementation torch (or auto)"
             )
         use_tcnn = cfg.grid_implementation == "tcnn" or (cfg.grid_implementation == "auto" and tcnn_available())
+        _say_grid_backend(use_tcnn, cfg.grid_implementation)
         if not use_tcnn:
             # nerfstudio's torch backend, batched over levels and corners with explicit derivatives
             # (casa_plugin.core.hashgrid): the same features, table layout and initialisation

@@ -18,6 +18,8 @@ import torch
 from nerfstudio.engine.callbacks import TrainingCallbackAttributes, TrainingCallbackLocation
 from nerfstudio.engine.optimizers import Optimizers
 
+from casa_plugin.ns.step_end import read_step_end
+
 
 @dataclass
 class StepResult:
@@ -60,6 +62,7 @@ class Harness:
         _, loss_dict, _ = self.pipeline.get_train_loss_dict(step=step)
         loss = functools.reduce(torch.add, loss_dict.values())
         loss.backward()
+        read_step_end(self.pipeline.model, [torch.isfinite(loss)])  # as the trainer's step: the lattice's fills
         self.optimizers.optimizer_step_all()
         self.optimizers.scheduler_step_all(step)
         for callback in self.callbacks:

@@ -119,7 +119,7 @@ class HostLPIPS:
 
     def __call__(self, img1: Tensor, img2: Tensor) -> Tensor:
         if not self.available:
-            return torch.tensor(float("nan"))
+            return torch.tensor(float("nan"), device=img1.device)
         self.net.to(img1.device)
         return self.net(img1, img2)
 

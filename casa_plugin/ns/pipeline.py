@@ -77,8 +77,9 @@ class CasaPipeline(VanillaPipeline):
         state = super().state_dict(*args, **kwargs)
         total = getattr(self.model, "total_steps", None)
         if total is not None and not args and not kwargs.get("destination"):
-            state[TOTAL_STEPS_KEY] = torch.tensor(int(total), dtype=torch.int64)
-            state[START_STEP_KEY] = torch.tensor(int(self.model.training_progress.start_step), dtype=torch.int64)
+            state[TOTAL_STEPS_KEY] = torch.tensor(int(total), dtype=torch.int64, device="cpu")
+            state[START_STEP_KEY] = torch.tensor(int(self.model.training_progress.start_step), dtype=torch.int64,
+                                                 device="cpu")
         return state
 
     def load_pipeline(self, loaded_state: Dict[str, Any], step: int) -> None:

@@ -151,9 +151,10 @@ class CasaTrainer(Trainer):
         return f"the last checkpoint is {files[0][1]}" if files else "no checkpoint was written"
 
     def train_iteration(self, step: int) -> TRAIN_INTERATION_OUTPUT:
-        """nerfstudio 1.1.5's ``Trainer.train_iteration``, unchanged but for two checks: every loss
-        term is finite before the backward pass, every gradient after it (without mixed precision). The host's
-        version is pinned by tests/test_host_pins.py."""
+        """nerfstudio 1.1.5's ``Trainer.train_iteration``, unchanged but for one check after the backward pass:
+        every loss term and (without mixed precision) every gradient is finite, or the optimiser step is not taken.
+        It reads one flag on the host: the training step's one host sync. The host's version is pinned by
+        tests/test_host_pins.py."""
         needs_zero = [
             group for group in self.optimizers.parameters.keys() if step % self.gradient_accumulation_steps[group] == 0
         ]
@@ -164,10 +165,8 @@ class CasaTrainer(Trainer):
         with torch.autocast(device_type=cpu_or_cuda_str, enabled=self.mixed_precision):
             _, loss_dict, metrics_dict = self.pipeline.get_train_loss_dict(step=step)
             loss = functools.reduce(torch.add, loss_dict.values())
-        self._check_losses(step, loss_dict)
         self.grad_scaler.scale(loss).backward()  # type: ignore
-        if not self.mixed_precision:
-            self._check_gradients(step, loss_dict)
+        self._check_finite(step, loss_dict)
         needs_step = [
             group
             for group in self.optimizers.parameters.keys()
@@ -192,20 +191,24 @@ class CasaTrainer(Trainer):
             self.optimizers.scheduler_step_all(step)
         return loss, loss_dict, metrics_dict  # type: ignore
 
-    def _check_losses(self, step: int, loss_dict: Dict[str, torch.Tensor]) -> None:
-        finite = torch.stack([torch.isfinite(v.detach()).all() for v in loss_dict.values()])
-        if bool(finite.all()):
-            return
-        bad = [f"{name} = {float(v.detach().float().mean())}" for name, v in loss_dict.items()
-               if not bool(torch.isfinite(v.detach()).all())]
-        raise NonFiniteTrainingError(f"non-finite loss at step {step}: {', '.join(bad)}; nothing of this step was "
-                                     f"saved ({self._last_checkpoint_text()}). Check the inputs and the loss "
-                                     "multipliers, or lower the learning rate")
+    def _check_finite(self, step: int, loss_dict: Dict[str, torch.Tensor]) -> None:
+        """Every loss term, and without mixed precision (whose scaler skips non-finite steps itself) every
+        gradient, is finite: one host read for all of them. Otherwise raise, naming the non-finite losses, or the
+        parameters whose gradient is not finite while every loss was."""
+        named = [] if self.mixed_precision else [(n, p.grad) for n, p in self.pipeline.named_parameters()
+                                                 if p.grad is not None]
+        from casa_plugin.ns.step_end import read_step_end
 
-    def _check_gradients(self, step: int, loss_dict: Dict[str, torch.Tensor]) -> None:
-        named = [(n, p.grad) for n, p in self.pipeline.named_parameters() if p.grad is not None]
-        if not named or bool(torch.stack([torch.isfinite(g).all() for _, g in named]).all()):
+        flags = [torch.isfinite(v.detach()).all() for v in loss_dict.values()] + [torch.isfinite(g).all()
+                                                                               for _, g in named]
+        if read_step_end(getattr(self.pipeline, "model", None), flags):  # the step's one host read (with the model's own values)
             return
+        bad_losses = [f"{name} = {float(v.detach().float().mean())}" for name, v in loss_dict.items()
+                      if not bool(torch.isfinite(v.detach()).all())]
+        if bad_losses:
+            raise NonFiniteTrainingError(f"non-finite loss at step {step}: {', '.join(bad_losses)}; nothing of this "
+                                         f"step was saved ({self._last_checkpoint_text()}). Check the inputs and the "
+                                         "loss multipliers, or lower the learning rate")
         bad = [n for n, g in named if not bool(torch.isfinite(g).all())]
         losses = ", ".join(f"{k} = {float(v.detach().float().mean()):.4g}" for k, v in loss_dict.items())
         raise NonFiniteTrainingError(f"non-finite gradient at step {step} in {len(bad)} parameter(s) (first: "

@@ -114,7 +114,8 @@ class CasaUncertaintyDataManager(CasaDataManager):
         sampler = getattr(self, "train_pixel_sampler", None)
         if hasattr(sampler, "set_guide_maps") and sampler.config.guide == "uncertainty":
             train = self.train_maps()
-            sampler.set_guide_maps(torch.maximum(train["u_sem"], train["u_photo"]))  # U_total, the paper's fusion
+            # U_total, the paper's fusion; on the host, where the pixel sampler draws (no device read per step)
+            sampler.set_guide_maps(torch.maximum(train["u_sem"], train["u_photo"]).cpu())
         if hasattr(self, "fixed_indices_eval_dataloader"):
             self.fixed_indices_eval_dataloader = _WithUncertainty(self.fixed_indices_eval_dataloader, self)
 
