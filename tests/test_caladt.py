@@ -9,8 +9,11 @@ import pytest
 import torch
 
 from casa_plugin.core.caladt import (
+    ConstantXi,
+    CurvatureXi,
     LatticeXi,
     PerRayXi,
+    PixelXi,
     XiLattice,
     caladt_modulation,
     curvature_proxy,
@@ -109,9 +112,12 @@ def test_near_surface_band():
     psi0, _ = caladt_modulation(points, sdf_fn(points), normal(points), normal, band=0.05, delta=0.001, radius=1.0,
                                 gate=0.0)
     assert torch.equal(psi0, torch.ones(3, dtype=torch.float64))
-    with pytest.raises(ValueError, match="xi_signal"):
-        caladt_modulation(points, sdf_fn(points), normal(points), normal, band=1.0, delta=0.001, radius=1.0,
-                          gate=1.0, signal="angmf")
+    # the 'angmf' signal: xi = the given per-sample value at the near samples, 0 elsewhere
+    _, xi_pixel = caladt_modulation(points, sdf_fn(points), normal(points), normal, band=0.05, delta=0.001,
+                                    radius=1.0, gate=1.0, signal=PixelXi(torch.full((3,), 0.7, dtype=torch.float64)))
+    assert xi_pixel.tolist() == [pytest.approx(0.7), pytest.approx(0.7), 0.0]
+    with pytest.raises(ValueError, match="xi_constant"):
+        ConstantXi(1.5)
 
 
 # ----------------------------------------------------------------------------- the field head
@@ -213,7 +219,8 @@ def test_per_ray_xi_uses_the_sample_closest_to_the_surface():
     points[:, 0] = xs.reshape(-1)
     kwargs = dict(band=0.05, delta=0.002, radius=1.0, gate=1.0)
     psi_s, xi_s = caladt_modulation(points, sdf_fn(points), normal(points), normal, **kwargs)
-    psi_r, xi_r = caladt_modulation(points, sdf_fn(points), normal(points), normal, xi_points=PerRayXi(2, 3), **kwargs)
+    psi_r, xi_r = caladt_modulation(points, sdf_fn(points), normal(points), normal, signal=CurvatureXi(PerRayXi(2, 3)),
+                                    **kwargs)
     expected = math.tanh(1 / 0.2)
     assert xi_r[:2].tolist() == pytest.approx([expected, expected], rel=0.02)  # shared by the near samples
     assert xi_r[2] == 0 and (xi_r[3:] == 0).all()  # |f| = 0.06 > band; ray 2 has no near sample
@@ -270,11 +277,11 @@ def test_lattice_matches_the_exact_xi_on_analytic_sdfs(shape, r, delta, radius):
     keep = pts.abs().max(dim=1).values < 0.98
     pts = pts[keep]
     sdf = sdf_fn(pts)
-    kwargs = dict(band=0.02, delta=delta, radius=radius, gate=1.0, lambda_h=1.0, alpha_h=2.0, signal="curvature")
+    kwargs = dict(band=0.02, delta=delta, radius=radius, gate=1.0, lambda_h=1.0, alpha_h=2.0)
     _, xi_exact = caladt_modulation(pts, sdf, normal_fn(pts), normal_fn, **kwargs)
     assert 0.2 < float(xi_exact.median()) < 0.8  # unsaturated: the comparison can fail
     lattice = XiLattice(-1.0, 1.0, resolution=128, refresh_every=100)
-    _, xi_lat = caladt_modulation(pts, sdf, normal_fn(pts), normal_fn, xi_points=LatticeXi(lattice), **kwargs)
+    _, xi_lat = caladt_modulation(pts, sdf, normal_fn(pts), normal_fn, signal=CurvatureXi(LatticeXi(lattice)), **kwargs)
     rel = ((xi_lat - xi_exact).abs() / xi_exact.clamp_min(1e-6))
     assert float(rel.median()) < 0.02 and float(rel.quantile(0.95)) < 0.05, (float(rel.median()), float(rel.max()))
     assert len(lattice) < 8 * len(pts)  # corners are shared by the samples

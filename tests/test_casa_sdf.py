@@ -305,6 +305,21 @@ def test_angmf_signal_renders_eval_images_after_the_gate_opens(tiny_with_caches,
     inv_s = float(model.field.deviation_network.get_variance())
     assert float(with_map["sharpness"].max()) > inv_s * 1.5  # Psi = 1 + 0.8^2 near the surface
     assert float(without["sharpness"].max()) <= inv_s * (1 + 1e-4)  # no map: xi = 0, the global sharpness
+    # the scalar outputs come coloured over fixed ranges too, the same for every view (the viewer shows them as is)
+    from nerfstudio.utils.colormaps import ColormapOptions, apply_colormap
+
+    ranges = model.scalar_ranges()
+    assert ranges["xi"] == (0.0, 1.0) and ranges["psi"] == (1.0, 2.0)
+    assert ranges["sharpness"] == pytest.approx((inv_s, 2 * inv_s))
+    for outputs in (with_map, without):
+        assert outputs["xi_fixed"].shape == (h, w, 3) and outputs["psi_fixed"].shape == (h, w, 3)
+        turbo = apply_colormap(((outputs["sharpness"] - inv_s) / inv_s).clamp(0, 1),
+                               ColormapOptions(colormap="turbo", normalize=False))
+        torch.testing.assert_close(outputs["sharpness_fixed"], turbo)
+    assert "prior_weight_fixed" not in without  # no map, no prior weight
+    # a novel view's global sharpness is the bottom of the range, not stretched to the colormap's top
+    torch.testing.assert_close(without["psi_fixed"][0, 0], apply_colormap(torch.zeros(1),
+                                                                           ColormapOptions(colormap="turbo")))
 
     out = tmp_path / "sharpness.png"
     assert casa_main(["report", "sharpness", "--load-config", str(config_path), "--resolution", "32",

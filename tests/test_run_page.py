@@ -9,6 +9,7 @@ and its data: URIs is requested, and a full-page screenshot lands next to the pa
 
 from __future__ import annotations
 
+import html
 import json
 import re
 from html.parser import HTMLParser
@@ -103,7 +104,12 @@ def test_the_page_is_one_file_with_every_section(run):
     ref = json.loads(reference.read_text())["metrics"]
     assert parsed.cells["reference"]["fscore"] == ref["fscore"] and parsed.cells["reference"]["acc"] == 0.02
     assert "difference" in parsed.cells and REFERENCE in text
-    assert "casa train --method casa-sdf --recipe paper" in text  # the reproducing command (casa_command.json)
+    # the command as typed (the row's recipe named) first, the every-flag reproducing command folded below it
+    command = json.loads(next(row.glob("run/*/run/casa_command.json")).read_text())
+    assert command["typed"].startswith("casa train --method casa-sdf --recipe cpu --data ")
+    assert "--max-num-iterations 20" in command["typed"]
+    typed_at, folded_at = text.find(html.escape(command["typed"])), text.find('<details class="every-flag">')
+    assert 0 < typed_at < folded_at < text.find("casa train --method casa-sdf --recipe paper")
     assert page.stat().st_size < 12e6
 
 

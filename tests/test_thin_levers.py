@@ -10,8 +10,8 @@ import numpy as np
 import pytest
 import torch
 
-from casa_plugin.core.caladt import (CurvatureScale, LatticeXi, PerRayXi, caladt_modulation, curvature_proxy,
-                                     xi_from_curvature)
+from casa_plugin.core.caladt import (CurvatureScale, CurvatureXi, LatticeXi, PerRayXi, caladt_modulation,
+                                     curvature_proxy, xi_from_curvature)
 from casa_plugin.core.saua import matched_lambda_base, prior_mass, prior_weight
 
 
@@ -97,13 +97,14 @@ def test_modulation_uses_the_scale_in_every_xi_mode():
     common = dict(band=0.05, delta=0.022, radius=2.2, gate=1.0)
     metric = CurvatureScale("metric", radius=2.2, length=0.04)
     _, xi_sample = caladt_modulation(points, sdf, normals, normal_fn, xi_of=metric.frozen, **common)
-    _, xi_ray = caladt_modulation(points, sdf.reshape(2, 1), normals, normal_fn, xi_points=PerRayXi(2, 1), xi_of=metric.frozen,
-                                  **common)
+    _, xi_ray = caladt_modulation(points, sdf.reshape(2, 1), normals, normal_fn, signal=CurvatureXi(PerRayXi(2, 1)),
+                                  xi_of=metric.frozen, **common)
     _, xi_paper = caladt_modulation(points, sdf, normals, normal_fn, **common)
     torch.testing.assert_close(xi_sample, xi_ray)
     assert float(xi_sample.max()) < 0.99 < float(xi_paper.min())
     lattice = XiLattice(-1.0, 1.0, 400, 10)
-    _, xi_lattice = caladt_modulation(points, sdf, normals, normal_fn, xi_points=LatticeXi(lattice), xi_of=metric.frozen, **common)
+    _, xi_lattice = caladt_modulation(points, sdf, normals, normal_fn, signal=CurvatureXi(LatticeXi(lattice)),
+                                      xi_of=metric.frozen, **common)
     assert float(xi_lattice.max()) < 0.99
 
 

@@ -115,6 +115,21 @@ def test_a_checkpoint_of_another_architecture_is_one_line(tiny_dataset, tmp_path
     assert "size mismatch for" not in err
     other = tmp_path / "out" / tiny_dataset.name / "casa-monosdf" / "other"
     assert not any(other.glob("*.yml")) and not (other / "casa_command.json").exists()  # nothing of it is left
+    # the same through nerfstudio's own ns-train (which writes config.yml before the trainer exists): exit 2, and
+    # the refused run's config.yml is gone too
+    from nerfstudio.scripts.train import main as ns_train_main
+
+    from casa_plugin.cli.train import build_config, trainer_argv
+
+    argv = trainer_argv("casa-monosdf", "cpu", tiny_dataset, tmp_path / "ns", "x", "ns-train",
+                        ["--max-num-iterations", "2", "--pipeline.model.sdf-field.hidden-dim", "32", "--load-dir",
+                         str(small / "nerfstudio_models")])
+    config = build_config("casa-monosdf", argv)
+    with pytest.raises(SystemExit) as stop:
+        ns_train_main(config)
+    assert stop.value.code == 2
+    assert "does not fit this model" in capsys.readouterr().err
+    assert not (config.get_base_dir() / "config.yml").exists()
 
 
 def test_tau_counts_from_the_start_step():

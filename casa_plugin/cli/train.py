@@ -31,6 +31,23 @@ from pathlib import Path
 from casa_plugin.experiments.stages import METHODS, build_config, trainer_argv  # noqa: F401 (bench scripts)
 
 
+
+def typed_command(args, extra) -> str:
+    """The ``casa train`` command as the user typed it (the recipe named, not spelled out), for the run page."""
+    import shlex
+
+    words = ["casa", "train", "--method", args.method, "--recipe", args.recipe, "--data", str(args.data)]
+    if args.output_dir != Path("outputs"):
+        words += ["--output-dir", str(args.output_dir)]
+    if args.experiment_name:
+        words += ["--experiment-name", args.experiment_name]
+    if args.timestamp != "run":
+        words += ["--timestamp", args.timestamp]
+    if args.allow_external_paths:
+        words.append("--allow-external-paths")
+        extra = extra[2:]  # the dataparser flag it stands for
+    return shlex.join(words + (["--", *extra] if extra else []))
+
 def add_parser(subparsers) -> None:
     p = subparsers.add_parser("train", help="train a casa method with a named recipe (wraps ns-train)",
                               description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -142,7 +159,8 @@ def run(args) -> int:
         with own_run_folder(config.get_base_dir(), overwrite=args.overwrite):
             # every option that differs from this code's defaults: the command reproduces the run whatever the
             # recipe files say later
-            write_command_file(config, method_trainer_config(args.method), args.method, args.data)
+            write_command_file(config, method_trainer_config(args.method), args.method, args.data,
+                               typed=typed_command(args, extra))
             print(f"casa train: config written to {train(config)}", flush=True)
     except RunFolderTaken as err:
         raise CasaError(str(err)) from None

@@ -12,7 +12,9 @@ Pure functions on tensors (no nerfstudio):
 * :class:`XiLattice`          a lazily filled lattice of exact xi values, looked up trilinearly
                               (the amortised evaluation of the per-sample xi(x); in :mod:`casa_plugin.core.xi_lattice`);
 * :func:`xi_points_strategy`  where |H_est| is evaluated (``xi-points``): :class:`PerSampleXi` (the paper's),
-                              :class:`PerRayXi` or :class:`LatticeXi`, one value handed to :func:`caladt_modulation`.
+                              :class:`PerRayXi` or :class:`LatticeXi`, inside the signal strategy
+                              (:class:`CurvatureXi`, :class:`PixelXi`, :class:`ConstantXi`, :class:`NoXi`) handed to
+                              :func:`caladt_modulation`.
 """
 
 from __future__ import annotations
@@ -282,6 +284,42 @@ def sharpness_modulation(xi: Tensor, gate: float, lambda_h: float = LAMBDA_H, al
     return 1.0 + gate * lambda_h * xi.clamp_min(0.0) ** alpha_h
 
 
+@dataclass(frozen=True)
+class CurvatureXi:
+    """The paper's signal: xi = xi_of(|H_est|) at the near-surface samples, |H_est| evaluated by ``xi_points``."""
+
+    xi_points: XiPoints = PER_SAMPLE
+
+
+@dataclass(frozen=True)
+class PixelXi:
+    """Signal 'angmf': xi = a given per-sample value at the near-surface samples (the ray pixel's U_sem)."""
+
+    values: Tensor
+
+
+@dataclass(frozen=True)
+class ConstantXi:
+    """Signal 'constant': xi = c at EVERY sample, near the surface or not: a global sharpness gain
+    1 + g lambda_H c^alpha_H, the control that tells spatial adaptation from a globally sharper density."""
+
+    value: float
+
+    def __post_init__(self) -> None:
+        if not 0.0 <= self.value <= 1.0:
+            raise ValueError(f"xi_constant must lie in [0, 1] (xi = tanh(...) does), got {self.value}")
+
+
+@dataclass(frozen=True)
+class NoXi:
+    """Signal 'fixed': xi = 0, Psi_H = 1 (the host's sharpness)."""
+
+
+#: the signal strategies (one argument of :func:`caladt_modulation`, chosen by ``--pipeline.model.caladt.signal``)
+XiSignal = Union[CurvatureXi, PixelXi, ConstantXi, NoXi]
+CURVATURE = CurvatureXi()
+
+
 def caladt_modulation(
     points: Tensor,
     sdf: Tensor,
@@ -294,10 +332,7 @@ def caladt_modulation(
     gate: float,
     lambda_h: float = LAMBDA_H,
     alpha_h: float = ALPHA_H,
-    signal: str = "curvature",
-    xi_signal: Tensor = None,
-    xi_points: XiPoints = PER_SAMPLE,
-    xi_constant: float = 0.0,
+    signal: XiSignal = CURVATURE,
     xi_of: Optional[XiOf] = None,
 ) -> Tuple[Tensor, Tensor]:
     """Psi_H and xi for a batch of samples, evaluated only near the surface.
@@ -312,12 +347,9 @@ def caladt_modulation(
         normal_fn: (M,3) -> (M,3) unit normals, used for the 2 neighbours of each near sample.
         band, delta, radius: near-surface band, finite-difference step (0.01 R), R.
         gate, lambda_h, alpha_h: g(tau), lambda_H, alpha_H.
-        signal: "curvature" (xi from |H_est|), "angmf" (xi = the given ``xi_signal`` (N,), e.g.
-            the ray pixel's U_sem), "fixed" (xi = 0: Psi_H = 1), or "constant" (xi = ``xi_constant``
-            at EVERY sample, near the surface or not: a global sharpness gain 1 + g lambda_H c^alpha_H,
-            the control that tells spatial adaptation from a globally sharper density).
-        xi_points: where |H_est| is evaluated ('curvature'): :data:`PER_SAMPLE` (the paper's), a
-            :class:`PerRayXi` or a :class:`LatticeXi` (see :func:`xi_points_strategy`).
+        signal: where xi comes from: :class:`CurvatureXi` (the paper's |H_est|, with its ``xi_points``:
+            :data:`PER_SAMPLE`, a :class:`PerRayXi` or a :class:`LatticeXi`, see :func:`xi_points_strategy`),
+            :class:`PixelXi`, :class:`ConstantXi` or :class:`NoXi`.
         xi_of: |H_est| -> xi (e.g. a :class:`CurvatureScale`); default tanh(|H_est| R), the paper's.
     Returns:
         psi (N,), xi (N,).
@@ -326,13 +358,19 @@ def caladt_modulation(
         xi_of = lambda h: xi_from_curvature(h, radius)  # noqa: E731 - the paper's xi
     sdf = sdf.reshape(-1)
     xi = torch.zeros_like(sdf)
-    if signal == "fixed" or gate == 0.0 or lambda_h == 0.0:
+    if isinstance(signal, NoXi) or gate == 0.0 or lambda_h == 0.0:
         return torch.ones_like(sdf), xi
-    if signal == "constant":
-        if not 0.0 <= xi_constant <= 1.0:
-            raise ValueError(f"xi_constant must lie in [0, 1] (xi = tanh(...) does), got {xi_constant}")
-        xi = torch.full_like(sdf, float(xi_constant))
+    if isinstance(signal, ConstantXi):
+        xi = torch.full_like(sdf, float(signal.value))
         return sharpness_modulation(xi, gate, lambda_h, alpha_h), xi
+    near = sdf.abs() < band
+    if isinstance(signal, CurvatureXi):
+        xi = signal.xi_points(points, normals, sdf, near, normal_fn, delta, xi_of)
+    elif isinstance(signal, PixelXi):
+        xi = torch.where(near, signal.values.reshape(-1).to(sdf.dtype), xi)
+    else:
+        raise TypeError(f"unknown CALADT signal {signal!r} (expected CurvatureXi, PixelXi, ConstantXi or NoXi)")
+    return sharpness_modulation(xi, gate, lambda_h, alpha_h), xi
     near = sdf.abs() < band
     if signal == "curvature":
         xi = xi_points(points, normals, sdf, near, normal_fn, delta, xi_of)

@@ -15,7 +15,7 @@ from __future__ import annotations
 import dataclasses
 from enum import Enum
 from pathlib import PurePath
-from typing import Any, List
+from typing import Any, List, Optional
 
 from casa_plugin.run_folder import COMMAND_FILE  # the file casa train writes beside config.yml
 
@@ -82,8 +82,9 @@ def reproducing_command(method: str, data: Any, flags: List[str]) -> str:
     return shlex.join(["casa", "train", "--method", method, "--recipe", "paper", "--data", str(data), "--", *flags])
 
 
-def write_command_file(config: Any, default: Any, method: str, data: Any) -> Any:
-    """Write RUN_DIR/casa_command.json (``flags``, ``command``, ``max_num_iterations``: a run is finished when it
+def write_command_file(config: Any, default: Any, method: str, data: Any, typed: Optional[str] = None) -> Any:
+    """Write RUN_DIR/casa_command.json (``flags``, ``command``: every option that differs from the code's defaults,
+    ``typed``: the command as the user typed it, recipe and all, ``max_num_iterations``: a run is finished when it
     has a checkpoint of its last step) for a parsed TrainerConfig; returns its path."""
     from pathlib import Path
 
@@ -92,6 +93,9 @@ def write_command_file(config: Any, default: Any, method: str, data: Any) -> Any
     flags = config_flags(config, default)
     path = Path(config.get_base_dir()) / COMMAND_FILE
     path.parent.mkdir(parents=True, exist_ok=True)
-    atomic_write_json(path, {"method": method, "flags": flags, "command": reproducing_command(method, data, flags),
-                             "max_num_iterations": int(config.max_num_iterations)})
+    record = {"method": method, "flags": flags, "command": reproducing_command(method, data, flags),
+              "max_num_iterations": int(config.max_num_iterations)}
+    if typed:
+        record["typed"] = typed
+    atomic_write_json(path, record)
     return path

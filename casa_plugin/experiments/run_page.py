@@ -296,10 +296,19 @@ def _header(files: RunFiles, config, data: Path, result: Dict) -> Tuple[str, str
             ("mesh", str(files.mesh)), ("run folder", str(files.run_dir))]
     if status.get("table"):
         rows.insert(1, ("ablation row", f"{status['table']} / {status.get('row')} / seed {status.get('seed')}"))
-    commands = [("train", command["command"])] if command.get("command") else []
+    commands = []
+    if command.get("typed"):  # as the user typed it; the every-flag form below it, folded
+        commands.append(("train", command["typed"]))
+    elif command.get("command"):
+        commands.append(("train", command["command"]))
     commands += list(zip(("mesh", "evaluate"), (status.get("commands") or [])[1:]))  # casa ablate's other stages
     body = '<table class="facts">' + "".join(f"<tr><th>{_e(k)}</th><td>{_e(v)}</td></tr>" for k, v in rows) + "</table>"
-    body += "".join(f'<h3>{_e(stage)}</h3><pre class="command">{_e(text)}</pre>' for stage, text in commands)
+    body += "".join(f'<h3>{_e(stage)}</h3><pre class="command">{_e(text)}</pre>' for stage, text in commands[:1])
+    if command.get("typed") and command.get("command"):
+        body += ('<details class="every-flag"><summary>the same training with every option that differs from the '
+                 "code's defaults (reproduces it whatever the recipe files say later)</summary>"
+                 f'<pre class="command">{_e(command["command"])}</pre></details>')
+    body += "".join(f'<h3>{_e(stage)}</h3><pre class="command">{_e(text)}</pre>' for stage, text in commands[1:])
     if not command.get("command"):
         body += f'<p class="note">Left out: no reproducing command ({COMMAND_FILE} is missing in the run folder).</p>'
     label = f"{method}: {status['row']}" if status.get("row") else (result.get("name") or method)

@@ -25,9 +25,10 @@ from torch import Tensor
 from nerfstudio.cameras.rays import RaySamples
 from nerfstudio.field_components.field_heads import FieldHeadNames
 
-from casa_plugin.core.caladt import (ALPHA_H, BAND_M, DELTA_REL, LAMBDA_H, SIGNALS, TAU_0, TAU_1, XI_SCALES,
-                                     CurvatureScale, Signal, XiLattice, XiPointsName, XiScale,
-                                     caladt_modulation, progress_gate, xi_points_strategy)
+from casa_plugin.core.caladt import (ALPHA_H, BAND_M, DELTA_REL, LAMBDA_H, PER_SAMPLE, SIGNALS, TAU_0, TAU_1,
+                                     XI_SCALES, ConstantXi, CurvatureScale, CurvatureXi, NoXi, PixelXi, Signal,
+                                     XiLattice, XiPointsName, XiScale, caladt_modulation, progress_gate,
+                                     xi_points_strategy)
 from casa_plugin.core.neus import neus_alpha
 from casa_plugin.ns.field import CasaSDFField, CasaSDFFieldConfig
 from casa_plugin.ns.keys import SHARPNESS, U_SEM, XI
@@ -312,48 +313,64 @@ class CaladtSDFField(CasaSDFField):
         grad = gradient(torch.where(at_origin, points + NORMAL_NUDGE, points))
         return torch.nn.functional.normalize(grad, dim=-1)
 
-    def modulation(self, ray_samples: RaySamples, sdf: Tensor, gradients: Tensor) -> Tensor:
-        """Psi_H per sample, shape like ``sdf`` (..., 1); a constant for autograd. Computed in float32 whatever
+    def caladt_terms(self, points: Tensor, sdf: Tensor, normals: Tensor, *, pixel_u_sem: Optional[Tensor] = None,
+                     exact: bool = False, gate: Optional[float] = None,
+                     lambda_h: Optional[float] = None) -> Tuple[Tensor, Tensor]:
+        """Psi_H and xi (both shaped like ``sdf``) at ``points`` (N,3) with SDF values ``sdf`` (N values, any shape:
+        (rays, samples, 1) for per-ray xi) and unit ``normals`` (N,3): the field's one CALADT computation, used by
+        training's modulation, the renders' xi and the sharpness report.
+
+        The signal is the configured one (``pixel_u_sem``: the ray pixels' U_sem for 'angmf'). ``exact``: |H_est|
+        at every near sample and the xi scale frozen (renders of xi, the report); else the configured xi-points
+        (the lattice deferred while training) and, while training, the scale's running update. ``gate`` and
+        ``lambda_h`` default to the field's g(tau) and lambda_H. Computed in float32 under no_grad whatever
         autocast says (mixed precision): |H_est| is a finite difference of unit normals over delta = 0.01 R, a
         difference of about 1 % that bfloat16's 8-bit mantissa (0.4 % steps) would mostly lose."""
         cfg = self.caladt
         with torch.no_grad(), _float32(sdf):
-            points = ray_samples.frustums.get_start_positions().reshape(-1, 3).float()
-            sdf = sdf.float()
-            normals = torch.nn.functional.normalize(gradients.detach().reshape(-1, 3).float(), dim=-1)
-            xi_signal = None
-            if cfg.signal == "angmf":
-                xi_signal = self._u_sem_signal(ray_samples, sdf.numel(), sdf)
+            shape = tuple(sdf.shape)
+            sdf = sdf.detach().float()
+            if cfg.signal == "curvature":
+                xi_points = PER_SAMPLE if exact else xi_points_strategy(cfg.xi_points, shape, self.xi_lattice,
+                                                                        defer=self.training)
+                signal = CurvatureXi(xi_points)
+            elif cfg.signal == "angmf":
+                if pixel_u_sem is None:
+                    raise ValueError("CALADT signal 'angmf' needs the ray pixels' U_sem")
+                signal = PixelXi(pixel_u_sem)
+            elif cfg.signal == "constant":
+                signal = ConstantXi(cfg.xi_constant)
+            else:
+                signal = NoXi()
             psi, xi = caladt_modulation(
-                points, sdf.detach(), normals, self.normals_no_graph,
-                band=self.caladt_band, delta=cfg.delta_rel * self.caladt_radius, radius=self.caladt_radius,
-                gate=self.gate, lambda_h=cfg.lambda_h, alpha_h=cfg.alpha_h, signal=cfg.signal, xi_signal=xi_signal,
-                xi_points=xi_points_strategy(cfg.xi_points, tuple(sdf.shape), self.xi_lattice, defer=self.training),
-                xi_constant=cfg.xi_constant,
-                xi_of=self.xi_scale if self.training else self.xi_scale.frozen,
-            )
-            if self.training:
-                self._accumulate_xi(sdf.detach(), xi)
-            self._per_sample_xi = xi.reshape(sdf.shape)
-        return psi.reshape(sdf.shape)
+                points.float(), sdf, normals.float(), self.normals_no_graph, band=self.caladt_band,
+                delta=cfg.delta_rel * self.caladt_radius, radius=self.caladt_radius,
+                gate=self.gate if gate is None else gate, lambda_h=cfg.lambda_h if lambda_h is None else lambda_h,
+                alpha_h=cfg.alpha_h, signal=signal,
+                xi_of=self.xi_scale if (self.training and not exact) else self.xi_scale.frozen)
+        return psi.reshape(shape), xi.reshape(shape)
+
+    def _ray_inputs(self, ray_samples: RaySamples, sdf: Tensor, gradients: Tensor):
+        points = ray_samples.frustums.get_start_positions().reshape(-1, 3)
+        normals = torch.nn.functional.normalize(gradients.detach().reshape(-1, 3).float(), dim=-1)
+        u_sem = self._u_sem_signal(ray_samples, sdf.numel(), sdf) if self.caladt.signal == "angmf" else None
+        return points, normals, u_sem
+
+    def modulation(self, ray_samples: RaySamples, sdf: Tensor, gradients: Tensor) -> Tensor:
+        """Psi_H per sample, shape like ``sdf`` (..., 1); a constant for autograd (:meth:`caladt_terms`)."""
+        points, normals, u_sem = self._ray_inputs(ray_samples, sdf, gradients)
+        psi, xi = self.caladt_terms(points, sdf, normals, pixel_u_sem=u_sem)
+        if self.training:
+            self._accumulate_xi(sdf.detach(), xi.reshape(-1))
+        self._per_sample_xi = xi
+        return psi
 
     @torch.no_grad()
     def display_xi(self, ray_samples: RaySamples, sdf: Tensor, gradients: Tensor) -> Tensor:
         """xi per sample for a render while the modulation is off (gate closed): the same formula with the gate
         open, evaluated exactly (never through the lattice, whose cache training reads)."""
-        with _float32(sdf):
-            return self._display_xi(ray_samples, sdf.float(), gradients.float())
-
-    def _display_xi(self, ray_samples: RaySamples, sdf: Tensor, gradients: Tensor) -> Tensor:
-        cfg = self.caladt
-        points = ray_samples.frustums.get_start_positions().reshape(-1, 3).float()
-        normals = torch.nn.functional.normalize(gradients.detach().reshape(-1, 3), dim=-1)
-        xi_signal = self._u_sem_signal(ray_samples, sdf.numel(), sdf) if cfg.signal == "angmf" else None
-        _, xi = caladt_modulation(points, sdf.detach(), normals, self.normals_no_graph, band=self.caladt_band,
-                                  delta=cfg.delta_rel * self.caladt_radius, radius=self.caladt_radius, gate=1.0,
-                                  lambda_h=1.0, alpha_h=cfg.alpha_h, signal=cfg.signal, xi_signal=xi_signal,
-                                  xi_constant=cfg.xi_constant, xi_of=self.xi_scale.frozen)
-        return xi.reshape(sdf.shape)
+        points, normals, u_sem = self._ray_inputs(ray_samples, sdf, gradients)
+        return self.caladt_terms(points, sdf, normals, pixel_u_sem=u_sem, exact=True, gate=1.0, lambda_h=1.0)[1]
 
     def get_alpha(self, ray_samples: RaySamples, sdf: Optional[Tensor] = None, gradients: Optional[Tensor] = None):
         if not self.modulation_active or sdf is None or gradients is None:

@@ -14,7 +14,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Dict, List, Literal, Optional, Type, Union
+from typing import Dict, List, Literal, Optional, Tuple, Type, Union
 
 import numpy as np
 import torch
@@ -22,10 +22,10 @@ from torch import Tensor
 
 from nerfstudio.engine.callbacks import TrainingCallback, TrainingCallbackAttributes, TrainingCallbackLocation
 
-from casa_plugin.core.saua import (ANNEALED, TIME_DECAYED, EPS, ETA, LAMBDA_BASE, RELEASE_POWER, SCHEDULES, SOURCES, THRESHOLD,
-                                   Schedule, Source)
+from casa_plugin.core.saua import (ANNEALED, EPS, ETA, LAMBDA_BASE, RELEASE_POWER, SCHEDULES, SOURCES, THRESHOLD,
+                                   TIME_DECAYED, Schedule, Source)
 from casa_plugin.ns.caladt import CaladtConfig, CaladtSDFField, CaladtSDFFieldConfig
-from casa_plugin.ns.keys import PRIOR_WEIGHT, U_PHOTO, U_SEM, U_TOTAL
+from casa_plugin.ns.keys import PRIOR_WEIGHT, PSI, SHARPNESS, U_PHOTO, U_SEM, U_TOTAL, XI
 from casa_plugin.ns.model import CasaMonoSDFModel, CasaMonoSDFModelConfig
 from casa_plugin.ns.progress import TrainingProgress
 from casa_plugin.run_folder import CALADT_XI_FILE, SAUA_MASS_FILE
@@ -275,7 +275,32 @@ class CasaSDFModel(CasaMonoSDFModel):
         weight = self.prior_weight_map(maps) if maps is not None else None
         if weight is not None:
             outputs[PRIOR_WEIGHT] = weight.reshape(height, width, 1).to(outputs["rgb"])
+        outputs.update(self.fixed_range_outputs(outputs))
         return outputs
+
+    def scalar_ranges(self) -> Dict[str, Tuple[float, float]]:
+        """The fixed range of each CASA scalar output, the same for every view of a checkpoint: xi in [0, 1],
+        Psi_H in [1, 1 + lambda_H], the sharpness in [s_base, s_base (1 + lambda_H)], w_prior in [0, max(1,
+        lambda_base)] (the mass-preserving schedule's weights average 1: [0, 2])."""
+        gain = max(float(self.config.caladt.lambda_h), 1e-6)
+        s_base = float(self.field.deviation_network.get_variance())
+        schedule = self.config.saua.schedule
+        top = max(1.0, self.lambda_base or 1.0) if schedule in ANNEALED else 2.0 if schedule == "mass-preserving" \
+            else 1.0
+        return {XI: (0.0, 1.0), PSI: (1.0, 1.0 + gain), SHARPNESS: (s_base, s_base * (1.0 + gain)),
+                PRIOR_WEIGHT: (0.0, top)}
+
+    def fixed_range_outputs(self, outputs: Dict[str, Tensor]) -> Dict[str, Tensor]:
+        """``<name>_fixed``: each scalar output coloured (turbo) over its fixed range (:meth:`scalar_ranges`), so that
+        views compare in the viewer whatever its Normalize switch says (a 3-channel output is shown as it is)."""
+        from nerfstudio.utils.colormaps import ColormapOptions, apply_colormap
+
+        colored = {}
+        for key, (low, high) in self.scalar_ranges().items():
+            if key in outputs and outputs[key].shape[-1] == 1:
+                unit = ((outputs[key].float() - low) / (high - low)).clamp(0.0, 1.0)
+                colored[f"{key}_fixed"] = apply_colormap(unit, ColormapOptions(colormap="turbo", normalize=False))
+        return colored
 
     def prior_weight_map(self, maps: Dict[str, Tensor]) -> Optional[Tensor]:
         """w_prior(r, tau) of every pixel of one image's SAUA maps (H, W) at the current tau; None when it cannot

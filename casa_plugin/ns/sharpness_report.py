@@ -2,7 +2,7 @@
 
 For every mesh vertex x (on the zero level set, so inside CALADT's near-surface band):
 s(x) = inv_s * Psi_H(x, tau) with tau from the checkpoint's step, the same computation the
-field uses in training (``CaladtSDFField.modulation`` -> ``casa_plugin.core.caladt``); for a
+field uses in training (``CaladtSDFField.caladt_terms``, exact: |H_est| at every vertex); for a
 model without CALADT s(x) = inv_s everywhere. Writes a vertex-coloured PLY in the metric GT
 frame, a PNG (top-down and oblique views with a colour bar) and a JSON summary.
 """
@@ -19,8 +19,6 @@ import torch
 
 def vertex_sharpness(model, vertices_field: np.ndarray, chunk: int = 50_000) -> np.ndarray:
     """s(x) at field-frame points (V,3) for a loaded casa model."""
-    from casa_plugin.core.caladt import caladt_modulation
-
     field = model.field
     device = next(model.parameters()).device
     inv_s = float(field.deviation_network.get_variance().item())
@@ -33,11 +31,7 @@ def vertex_sharpness(model, vertices_field: np.ndarray, chunk: int = 50_000) -> 
         normals = field.normals_no_graph(x)
         with torch.no_grad():
             sdf = field.forward_geonetwork(x)[:, 0]
-            cfg = field.caladt
-            psi, _ = caladt_modulation(x, sdf, normals, field.normals_no_graph, band=field.caladt_band,
-                                       delta=cfg.delta_rel * field.caladt_radius, radius=field.caladt_radius,
-                                       gate=field.gate, lambda_h=cfg.lambda_h, alpha_h=cfg.alpha_h, signal=cfg.signal,
-                                       xi_constant=cfg.xi_constant, xi_of=field.xi_scale.frozen)
+        psi, _ = field.caladt_terms(x, sdf, normals, exact=True)  # the field's own computation, per vertex
         out.append((inv_s * psi).cpu().numpy())
     return np.concatenate(out)
 

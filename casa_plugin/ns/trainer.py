@@ -95,6 +95,7 @@ class CasaTrainer(Trainer):
         try:
             super().setup(test_mode=test_mode)
         except (DataFormatError, UncertaintyCacheError, CheckpointMismatch) as err:
+            self._forget_a_run_that_holds_nothing()
             _fail(err, exit_codes.REFUSED)
         # the run ends after its first step (0, or the one after a loaded checkpoint's) + its steps;
         # ``casa train --resume`` sets the end from the checkpoint (``RUN_END_KEY``) instead
@@ -104,6 +105,24 @@ class CasaTrainer(Trainer):
         if removed:
             CONSOLE.print(f"casa: removed {len(removed)} partial checkpoint file(s) an interrupted write left "
                           f"({', '.join(p.name for p in removed)})")
+
+    def _forget_a_run_that_holds_nothing(self) -> None:
+        """A training refused at its setup writes nothing: ``ns-train`` saved the run's config.yml before the trainer
+        was built; it is removed, with the folder when that is then empty, when the folder holds no checkpoint (so
+        the file describes nothing trained) and the file names this run's method and timestamp (``casa train``
+        removes its records itself)."""
+        from casa_plugin.run_folder import CONFIG_FILE, holds_run
+
+        base = Path(self.base_dir)
+        path = base / CONFIG_FILE
+        own = (f"\nmethod_name: {self.config.method_name}\n", f"\ntimestamp: {self.config.timestamp}\n")
+        try:
+            if holds_run(base) or not path.is_file() or not all(line in path.read_text() for line in own):
+                return
+            path.unlink()
+            base.rmdir()  # only when empty
+        except OSError:
+            pass
 
     def show_progress_to(self, end_step: int) -> None:
         """The run ends before ``end_step``: recorded in its checkpoints, and what nerfstudio's progress line (% done,
