@@ -17,7 +17,7 @@ ROOT = Path(__file__).resolve().parents[1]
 README = ROOT / "README.md"
 README_MAX_LINES = 180
 #: the methods whose ns-train commands are parsed (other methods are nerfstudio's, not ours)
-NS_METHODS = ("casa-monosdf", "casa-sdf")
+from casa_plugin.ns.methods import METHODS as NS_METHODS  # noqa: E402
 
 _FENCE = re.compile(r"^\s*(```+|~~~+)\s*([\w+-]*)")
 _LINK = re.compile(r"(?<!!)\[(?:[^\]\[]|\[[^\]]*\])*\]\(\s*<?([^)\s>]+)>?(?:\s+\"[^\"]*\")?\s*\)")

@@ -78,6 +78,12 @@ def test_entry_points_are_registered():
     parsers = {ep.name: ep.value for ep in entry_points(group="nerfstudio.dataparser_configs")}
     assert methods["casa-monosdf"] == "casa_plugin.ns.method_configs:casa_monosdf"
     assert methods["casa-sdf"] == "casa_plugin.ns.method_configs:casa_sdf"
+    # the one declaration of the names (casa_plugin.ns.methods) is what pyproject.toml registers
+    from casa_plugin.ns.method_configs import METHOD_FACTORIES
+    from casa_plugin.ns.methods import METHODS
+
+    assert {name for name, value in methods.items() if value.startswith("casa_plugin.")} == set(METHODS)
+    assert tuple(METHOD_FACTORIES) == METHODS
     assert parsers["casa-data"] == "casa_plugin.ns.data:casa_dataparser"
     spec = entry_points(group="nerfstudio.method_configs")["casa-monosdf"].load()
     assert spec.config.method_name == "casa-monosdf"

@@ -51,7 +51,7 @@ def typed_command(args, extra) -> str:
 def add_parser(subparsers) -> None:
     p = subparsers.add_parser("train", help="train a casa method with a named recipe (wraps ns-train)",
                               description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--method", default="casa-monosdf", choices=METHODS, help="registered method (default: %(default)s)")
+    p.add_argument("--method", default=METHODS[0], choices=METHODS, help="registered method (default: %(default)s)")
     p.add_argument("--recipe", default="paper", help="recipe name in configs/ (default: %(default)s); see --list-recipes")
     p.add_argument("--list-recipes", action="store_true", help="print the recipes and their flags, then exit")
     p.add_argument("--help-casa", action="store_true",

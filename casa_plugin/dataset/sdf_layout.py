@@ -23,7 +23,8 @@ from typing import Callable, Dict, Iterator, List, Optional, Sequence, Tuple
 
 import numpy as np
 
-from casa_plugin.dataset.validate import META_NAME
+from casa_plugin.dataset.paths import DataFormatError
+from casa_plugin.dataset.validate import META_NAME, load_meta_json
 
 PAIRS_NAME = "pairs.txt"
 #: pairs: at most this many source views per reference view, each seeing at least this
@@ -79,15 +80,12 @@ def write_meta(folder: Path, meta: Dict) -> Path:
 
 
 def read_meta_json(folder: Path) -> Dict:
-    """``meta_data.json`` as a dict, with a clear error when it is missing or broken."""
-    path = Path(folder) / META_NAME
-    if not path.is_file():
-        raise ConversionError(f"{path} not found: --data must be a dataset folder made by `casa convert` "
-                              "or `casa synth`")
+    """``meta_data.json`` as a dict (``validate.load_meta_json``: the one decoder of the file), its errors as a
+    converter's ConversionError."""
     try:
-        return json.loads(path.read_text())
-    except json.JSONDecodeError as err:
-        raise ConversionError(f"{path} is not valid JSON ({err})") from None
+        return load_meta_json(Path(folder))
+    except DataFormatError as err:
+        raise ConversionError(str(err)) from None
 
 
 def begin_output(output: Path, force: bool) -> Tuple[Path, Path]:

@@ -311,12 +311,11 @@ def _positive_int(meta: Dict, key: str, where: str) -> int:
     return value
 
 
-def read_meta(data_dir: Path, allow_external_paths: bool = False, check_files: bool = True) -> dict:
-    """Read and validate ``meta_data.json`` (module docstring). Returns the dict, normalised:
-    ``camera_model`` canonical, every ``camtoworld`` 4x4, ``external_paths`` (list) added.
-
-    ``check_files``: also check that the referenced files exist, the RGB sizes and the prior headers.
-    """
+def load_meta_json(data_dir: Path) -> dict:
+    """``meta_data.json`` of ``data_dir`` as it is on disk (a dict, not normalised): the one place the file is
+    decoded. Raises DataFormatError (one line: what, where, how to fix it) when it is missing, not UTF-8, not JSON,
+    nested absurdly deep, or not an object. :func:`read_meta` validates and normalises it; the writers that update
+    the file (``casa priors``) read it here so that they write back what they read."""
     data_dir = Path(data_dir)
     meta_path = data_dir / META_NAME
     require(meta_path.is_file(), f"{meta_path} not found: expected an sdfstudio-layout dataset "
@@ -331,6 +330,18 @@ def read_meta(data_dir: Path, allow_external_paths: bool = False, check_files: b
     except RecursionError:
         raise DataFormatError(f"{meta_path} is nested too deeply to be a dataset's meta_data.json") from None
     require(isinstance(meta, dict), f"{meta_path}: expected a JSON object at the top level")
+    return meta
+
+
+def read_meta(data_dir: Path, allow_external_paths: bool = False, check_files: bool = True) -> dict:
+    """Read and validate ``meta_data.json`` (module docstring). Returns the dict, normalised:
+    ``camera_model`` canonical, every ``camtoworld`` 4x4, ``external_paths`` (list) added.
+
+    ``check_files``: also check that the referenced files exist, the RGB sizes and the prior headers.
+    """
+    data_dir = Path(data_dir)
+    meta_path = data_dir / META_NAME
+    meta = load_meta_json(data_dir)
     for key in ("height", "width", "frames", "scene_box"):
         require(key in meta, f"{meta_path}: missing top-level key '{key}'")
     height, width = _positive_int(meta, "height", str(meta_path)), _positive_int(meta, "width", str(meta_path))

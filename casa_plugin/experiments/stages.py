@@ -14,9 +14,9 @@ import shlex
 from pathlib import Path
 from typing import Iterator, List, Optional
 
+from casa_plugin.ns.methods import METHODS  # re-exported: the command line's choices
 from casa_plugin.run_folder import CONFIG_FILE
 
-METHODS = ("casa-monosdf", "casa-sdf")
 
 def budget_flags(iterations: int) -> List[str]:
     """ns-train flags for a budget of ``iterations`` steps: the step count and the LR schedule's end."""

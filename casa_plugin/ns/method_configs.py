@@ -24,6 +24,7 @@ from nerfstudio.plugins.types import MethodSpecification
 from casa_plugin.ns.data import CasaDataParserConfig
 from casa_plugin.ns.datamanager import CasaDataManagerConfig
 from casa_plugin.ns.casa_sdf import CasaSDFModelConfig
+from casa_plugin.ns.methods import CASA_SDF, MONOSDF
 from casa_plugin.ns.model import CasaMonoSDFModelConfig
 from casa_plugin.ns.pipeline import CasaPipeline
 from casa_plugin.ns.uncertainty_datamanager import CasaUncertaintyDataManagerConfig
@@ -43,7 +44,7 @@ def default_device() -> str:
     return "cuda" if torch.cuda.is_available() else "cpu"
 
 
-def monosdf_trainer_config(method_name: str = "casa-monosdf", model: Optional[CasaMonoSDFModelConfig] = None) -> TrainerConfig:
+def monosdf_trainer_config(method_name: str = MONOSDF, model: Optional[CasaMonoSDFModelConfig] = None) -> TrainerConfig:
     """The full TrainerConfig with the paper recipe (the baseline's model unless ``model`` is given)."""
     return TrainerConfig(
         # non-finite checks, atomic checkpoints, resume from the newest readable one (casa_plugin.ns.trainer)
@@ -78,7 +79,7 @@ def monosdf_trainer_config(method_name: str = "casa-monosdf", model: Optional[Ca
     )
 
 
-def casa_sdf_trainer_config(method_name: str = "casa-sdf") -> TrainerConfig:
+def casa_sdf_trainer_config(method_name: str = CASA_SDF) -> TrainerConfig:
     """casa-sdf: the same recipe as the baseline, with the CASA-SDF model (CALADT + SAUA) and the
     uncertainty datamanager (SAUA's cached maps)."""
     config = monosdf_trainer_config(method_name, model=CasaSDFModelConfig(eval_num_rays_per_chunk=1024))
@@ -92,7 +93,7 @@ def casa_sdf_trainer_config(method_name: str = "casa-sdf") -> TrainerConfig:
 
 
 #: method name -> factory of its default TrainerConfig (one place; the entry points use it too)
-METHOD_FACTORIES = {"casa-monosdf": monosdf_trainer_config, "casa-sdf": casa_sdf_trainer_config}
+METHOD_FACTORIES = {MONOSDF: monosdf_trainer_config, CASA_SDF: casa_sdf_trainer_config}
 
 
 def method_trainer_config(name: str) -> TrainerConfig:
