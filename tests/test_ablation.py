@@ -16,6 +16,7 @@ import pytest
 
 from casa_plugin.experiments import ablation, ablation_report
 from casa_plugin.experiments.ablation_tables import TABLES, load_table
+from casa_plugin.experiments.stages import budget_flags
 
 
 def flags(table, row):
@@ -360,8 +361,10 @@ def _row(table, name):
 def _run_row(tmp_path, table, name, seed=0, row=None):
     data = tmp_path / "scene"
     data.mkdir(exist_ok=True)
-    return ablation.run_row(table, row or _row(table, name), seed, data, tmp_path / "out", "cpu", 4, 24,
-                            tmp_path / "out" / "region_thresholds.json")
+    from casa_plugin.experiments.study import StudySettings
+
+    study = StudySettings(data=data, out=tmp_path / "out", recipe="cpu", iterations=4, resolution=24)
+    return ablation.run_row(table, row or _row(table, name), seed, study)
 
 
 @pytest.fixture()
@@ -466,7 +469,7 @@ def test_what_cannot_be_resumed_is_trained_from_the_start_in_a_clean_folder(tmp_
     kept = tmp_path / "out/runs/components/baseline-static-threshold/seed0.replaced-1"
     assert json.loads((kept / "status.json").read_text())["flags"] == [*_row("components", "Baseline (static threshold)")["argv"],
                                                                         "--machine.seed", "0",
-                                                                        *ablation.budget_flags(4),
+                                                                        *budget_flags(4),
                                                                         "--steps-per-save", "4",
                                                                         # the cpu recipe's settings that follow
                                                                         # the budget, at 4 steps
@@ -495,11 +498,12 @@ def test_a_same_run_as_row_is_its_targets_task():
     from pathlib import Path
 
     from casa_plugin.experiments.identity import task_identity
+    from casa_plugin.experiments.study import StudySettings
 
     rows = {r["name"]: r for name in TABLES for r in load_table(name)["rows"]}
 
     def identity(name):
-        return task_identity(rows[name], 0, Path("data/room"), "cpu", None, 256, [])
+        return task_identity(rows[name], 0, StudySettings(data=Path("data/room"), out=Path("out"), recipe="cpu"))
 
     assert identity("Fixed (uniform priors)") == identity("MonoSDF (uniform)")
     assert identity("Fixed") == identity("Baseline (static threshold)")

@@ -113,6 +113,7 @@ def run(args) -> int:
     from casa_plugin import exit_codes
     from casa_plugin.experiments.ablation import Interrupted
     from casa_plugin.experiments.ablation_jobs import SlurmSettings
+    from casa_plugin.experiments.study import RunnerSettings, StudySettings
 
     if args.jobs < 1:
         raise CasaError(f"--jobs must be a positive number of runs at once, got {args.jobs}")
@@ -123,9 +124,10 @@ def run(args) -> int:
                               wait=not args.no_wait, cluster=args.submitit_cluster,
                               poll_s=30.0 if args.submitit_cluster == "slurm" else 1.0)
     try:
-        written = run_tables(names, args.data, args.output, args.recipe, args.max_num_iterations, seeds,
-                             args.resolution, extra, rows=args.rows, curve_every=args.curve_every, wait=args.wait,
-                             jobs=args.jobs, slurm=slurm, report_only=args.report_only)
+        study = StudySettings(data=args.data, out=args.output, recipe=args.recipe, iterations=args.max_num_iterations,
+                              resolution=args.resolution, extra=tuple(extra), curve_every=args.curve_every)
+        runner = RunnerSettings(jobs=args.jobs, slurm=slurm, wait=args.wait, report_only=args.report_only)
+        written = run_tables(names, study, seeds, rows=args.rows, runner=runner)
     except KeyboardInterrupt as err:  # Ctrl-C / SIGINT / SIGTERM to this runner, or a row whose child was interrupted
         from casa_plugin.cli import interrupted_by
         from casa_plugin.experiments.output_lock import LOCK_FILE

@@ -47,10 +47,9 @@ from casa_plugin.experiments.ablation_report import (RESULT_STATES, REGIONS, out
 from casa_plugin.experiments.ablation_tables import XI_CONSTANT_FLAG, load_table, row_slug, selected_rows
 from casa_plugin.experiments.config_diff import COMMAND_FILE
 from casa_plugin.experiments.identity import run_identity, same_flag_set, task_identity
-from casa_plugin.experiments.recipes import follow_budget
 from casa_plugin.experiments.output_lock import LOCK_FILE, LockHeld, OutputLock  # noqa: F401 (importers)
 from casa_plugin.experiments.provenance import run_provenance
-from casa_plugin.experiments.stages import budget_flags
+from casa_plugin.experiments.study import RunnerSettings, StudySettings
 from casa_plugin.fileio import atomic_write_json
 from casa_plugin.run_folder import CONFIG_FILE, MESH_FILE, METRICS_FILE, MODEL_DIR, SAUA_MASS_FILE, STATUS_FILE
 
@@ -156,10 +155,8 @@ def _curve_point(step: int, result: Dict) -> Dict:
             "thin_recall": ((result.get("parts") or {}).get("thin") or {}).get("recall")}
 
 
-def run_row(table: str, row: Dict, seed: int, data: Path, out: Path, recipe: str, iterations: Optional[int],
-            resolution: int, thresholds: Path, extra: Sequence[str] = (), curve_every: Optional[int] = None,
-            threads: Optional[int] = None) -> Dict:
-    """Train, extract and evaluate one row for one seed (and, with ``curve_every``, every N-th step's
+def run_row(table: str, row: Dict, seed: int, study: StudySettings) -> Dict:
+    """Train, extract and evaluate one row for one seed (and, with ``study.curve_every``, every N-th step's
     checkpoint: ``status["curve"]``); returns its status record (``state``: see :data:`RESULT_STATES`,
     else "failed" or, for a run that was killed, "running"). A child that was interrupted (Ctrl-C) records
     "interrupted" and raises :class:`Interrupted`: the runner stops, and the next run resumes the row.
@@ -167,9 +164,8 @@ def run_row(table: str, row: Dict, seed: int, data: Path, out: Path, recipe: str
     Work is never done twice: a result with the same flags is kept; a run with the same identity in
     another table is that row's result too (:func:`run_identity`); a training killed part-way is
     resumed from its newest checkpoint (``casa train --resume``), and a finished training whose mesh
-    or evaluation failed is not trained again. ``threads``: OMP threads of the children (None: this process's
-    environment), for several rows at once."""
-    run = RowRun(table, row, seed, data, out, recipe, iterations, resolution, thresholds, extra, curve_every, threads)
+    or evaluation failed is not trained again."""
+    run = RowRun(table, row, seed, study)
     return run.earlier_result() or run.train_mesh_and_evaluate()
 
 
@@ -177,12 +173,13 @@ class RowRun:
     """One row x seed of :func:`run_row`, step by step: its flags and commands, an earlier result it can keep or
     share, then train -> extract the mesh -> evaluate (-> the curve), each outcome written to ``status.json``."""
 
-    def __init__(self, table: str, row: Dict, seed: int, data: Path, out: Path, recipe: str,
-                 iterations: Optional[int], resolution: int, thresholds: Path, extra: Sequence[str],
-                 curve_every: Optional[int], threads: Optional[int]) -> None:
-        self.table, self.row, self.seed, self.data, self.out = table, row, seed, data, out
-        self.resolution, self.thresholds, self.curve_every = resolution, thresholds, curve_every
+    def __init__(self, table: str, row: Dict, seed: int, study: StudySettings) -> None:
+        out = study.out
+        self.table, self.row, self.seed, self.study = table, row, seed, study
+        self.data, self.out, self.resolution, self.curve_every = study.data, out, study.resolution, study.curve_every
+        self.thresholds = study.thresholds
         self.label = f"{table} / {row['name']} / seed {seed}"
+        threads = study.threads
         self.env = None if threads is None else dict(os.environ, OMP_NUM_THREADS=str(threads),
                                                      MKL_NUM_THREADS=str(threads))
         self.row_dir = _row_dir(out, table, row["name"], seed)
@@ -190,22 +187,19 @@ class RowRun:
         self.status_path, self.log = self.row_dir / STATUS_FILE, self.row_dir / "log.txt"
         self.run_dir = _run_dir(self.row_dir, row["method"])
         self.status: Dict = {"table": table, "row": row["name"], "seed": seed, "method": row["method"]}
-        self.flags: List[str] = [*row["argv"], "--machine.seed", str(seed)]
-        if iterations is not None:
-            self.flags += [*budget_flags(iterations), "--steps-per-save", str(iterations)]
         self.setup_error: Optional[str] = None
+        xi_constant: List[str] = []
         try:
             if row.get("xi_constant_from"):
-                self.flags += [XI_CONSTANT_FLAG, repr(_xi_constant(table, row, seed, out))]
+                xi_constant = [XI_CONSTANT_FLAG, repr(_xi_constant(table, row, seed, out))]
         except RuntimeError as err:
             self.setup_error = str(err)
-        self.flags += list(extra)
-        self.flags += follow_budget(recipe, self.flags)  # explicit: a row's flags say all it trains with
-        self.train = _casa("train", "--method", row["method"], "--recipe", recipe, "--data", str(data),
+        self.flags: List[str] = study.row_flags(row, seed, xi_constant)
+        self.train = _casa("train", "--method", row["method"], "--recipe", study.recipe, "--data", str(study.data),
                            "--output-dir", str(self.row_dir), "--experiment-name", "run", "--timestamp", "run", "--",
                            *self.flags)
-        if curve_every:  # intermediate checkpoints only; the optimisation is the same
-            self.train += ["--steps-per-save", str(curve_every), "--save-only-latest-checkpoint", "False"]
+        if self.curve_every:  # intermediate checkpoints only; the optimisation is the same
+            self.train += ["--steps-per-save", str(self.curve_every), "--save-only-latest-checkpoint", "False"]
         self.mesh, self.metrics = self.row_dir / MESH_FILE, self.row_dir / METRICS_FILE
 
     # ------------------------------------------------------------------ commands
@@ -389,29 +383,26 @@ def _read_json(path: Path) -> Optional[Dict]:
         return None
 
 
-def run_tables(names: Sequence[str], data: Path, out: Path, recipe: str, iterations: Optional[int],
-               seeds: Sequence[int], resolution: int, extra: Sequence[str] = (),
-               rows: Optional[Sequence[str]] = None, curve_every: Optional[int] = None,
-               wait: bool = False, jobs: int = 1, slurm=None, report_only: bool = False) -> List[Path]:
-    """Every row x seed of the named tables (``extra``: ns-train flags appended to every row; ``rows``: only
-    these rows, in this order; the tables still list the other rows' earlier results), holding the output
-    folder's lock (:class:`OutputLock`; ``wait``: wait for another runner instead of refusing). ``jobs``: this
-    many row x seed runs at once on this machine; ``slurm`` (:class:`~.ablation_jobs.SlurmSettings`): as SLURM
-    jobs through submitit instead (:mod:`casa_plugin.experiments.ablation_jobs`). ``report_only``: train
-    nothing; write the tables from the results already in ``out`` (without the lock: it only reads the rows'
-    status.json, so it can run beside a runner that is still training)."""
-    if report_only:
+def run_tables(names: Sequence[str], study: StudySettings, seeds: Sequence[int],
+               rows: Optional[Sequence[str]] = None, runner: RunnerSettings = RunnerSettings()) -> List[Path]:
+    """Every row x seed of the named tables (``rows``: only these rows, in this order; the tables still list the
+    other rows' earlier results), with ``study``'s settings, holding the output folder's lock (:class:`OutputLock`;
+    ``runner.wait``: wait for another runner instead of refusing). ``runner.jobs``: this many row x seed runs at
+    once on this machine; ``runner.slurm`` (:class:`~.ablation_jobs.SlurmSettings`): as SLURM jobs through
+    submitit instead (:mod:`casa_plugin.experiments.ablation_jobs`). ``runner.report_only``: train nothing; write
+    the tables from the results already in ``study.out`` (without the lock: it only reads the rows' status.json,
+    so it can run beside a runner that is still training)."""
+    out = study.out
+    if runner.report_only:
         if not out.is_dir():
             raise RuntimeError(f"--report-only: {out} does not exist; it reads the results of an earlier casa ablate")
-        return _run_tables(names, data, out, recipe, iterations, seeds, resolution, extra, rows, curve_every, jobs,
-                           slurm, report_only=True)
+        return _run_tables(names, study, seeds, rows, runner)
     existed = out.exists()
     out.mkdir(parents=True, exist_ok=True)
     try:
-        with OutputLock(out, wait=wait):
-            check_settings(names, rows, recipe, extra)
-            return _run_tables(names, data, out, recipe, iterations, seeds, resolution, extra, rows, curve_every,
-                               jobs, slurm)
+        with OutputLock(out, wait=runner.wait):
+            check_settings(names, rows, study.recipe, study.extra)
+            return _run_tables(names, study, seeds, rows, runner)
     except SettingsRefused:
         if not existed and not any(out.iterdir()):  # refused before anything was written: leave no folder
             out.rmdir()
@@ -437,31 +428,31 @@ def check_settings(names: Sequence[str], rows: Optional[Sequence[str]], recipe: 
             raise SettingsRefused(f"{err} (in the flags given to every row)") from None
 
 
-def _slurm_job(table, row, seed, data, out, recipe, iterations, resolution, thresholds, extra, curve_every, threads):
+def _slurm_job(table: str, row: Dict, seed: int, study: StudySettings) -> Dict:
     """What one SLURM job runs: :func:`run_row` (on the node; it writes the row's status.json)."""
-    return run_row(table, row, seed, Path(data), Path(out), recipe, iterations, resolution, Path(thresholds), extra,
-                   curve_every=curve_every, threads=threads)
+    return run_row(table, row, seed, study)
 
 
-def _run_tables(names, data, out, recipe, iterations, seeds, resolution, extra, rows, curve_every, jobs,
-                slurm, report_only: bool = False) -> List[Path]:
+def _run_tables(names: Sequence[str], study: StudySettings, seeds: Sequence[int], rows: Optional[Sequence[str]],
+                runner: RunnerSettings) -> List[Path]:
     from casa_plugin.experiments import ablation_jobs as J
     from casa_plugin.experiments.ablation_report import machine_line
 
+    data, out, report_only, slurm = study.data, study.out, runner.report_only, runner.slurm
     log = out / "setup_log.txt"
-    thresholds = out / "region_thresholds.json"
+    thresholds = study.thresholds
     if not report_only:
         ensure_uncertainty(data, log)
     if not report_only and not thresholds.is_file():
         if _run(_casa("regions", "fit", "--gt", str(data / "gt_mesh.ply"), "--output", str(thresholds)), log) != 0:
             raise RuntimeError(f"casa regions fit failed; see {log}")
-    header = (f"Data `{data.name}`, recipe `{recipe}`, " + (f"{iterations} iterations" if iterations else
-                                                              "recipe iterations")
-              + f", seeds {list(seeds)}, mesh {resolution}^3, ScanNet protocol (5 cm, 2 cm down-sampling), "
-              f"frustum-depth culling" + (f", extra flags `{shlex.join(extra)}`" if extra else "")
+    header = (f"Data `{data.name}`, recipe `{study.recipe}`, "
+              + (f"{study.iterations} iterations" if study.iterations else "recipe iterations")
+              + f", seeds {list(seeds)}, mesh {study.resolution}^3, ScanNet protocol (5 cm, 2 cm down-sampling), "
+              f"frustum-depth culling" + (f", extra flags `{shlex.join(study.extra)}`" if study.extra else "")
               + f"; machine: {machine_line()}.")
     tables = [load_table(name) for name in names]
-    tasks = [J.Task(table["table"], row, seed, task_identity(row, seed, data, recipe, iterations, resolution, extra))
+    tasks = [J.Task(table["table"], row, seed, task_identity(row, seed, study))
              for table in tables for row in selected_rows(table, rows) for seed in seeds]
 
     missing = f"no result in {out}" if report_only else "not finished (a job is queued or running)"
@@ -476,20 +467,18 @@ def _run_tables(names, data, out, recipe, iterations, seeds, resolution, extra, 
     elif slurm is not None:
         statuses = J.run_slurm(
             tasks, _slurm_job,
-            lambda t: (t.table, t.row, t.seed, str(data), str(out), recipe, iterations, resolution, str(thresholds),
-                       list(extra), curve_every, slurm.cpus_per_job),
+            lambda t: (t.table, t.row, t.seed, study.with_threads(slurm.cpus_per_job)),
             lambda t: _read_json(_row_dir(out, t.table, t.row["name"], t.seed) / STATUS_FILE),
             lambda s: bool(s) and s.get("state") in RESULT_STATES, out / "slurm", slurm)
         for task, status in zip(tasks, statuses):
             report(task, status)
     else:
         def run(task: J.Task, threads: Optional[int]) -> Dict:
-            status = run_row(task.table, task.row, task.seed, data, out, recipe, iterations, resolution, thresholds,
-                             extra, curve_every=curve_every, threads=threads)
+            status = run_row(task.table, task.row, task.seed, study.with_threads(threads))
             report(task, status)
             return status
 
-        statuses = J.run_local(tasks, run, jobs=jobs)
+        statuses = J.run_local(tasks, run, jobs=runner.jobs)
     by_task = {(t.table, t.row["name"], t.seed): s for t, s in zip(tasks, statuses) if s}
     written = []
     for table in tables:

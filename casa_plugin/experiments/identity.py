@@ -9,8 +9,6 @@ import shlex
 from pathlib import Path
 from typing import Dict, List, Optional, Sequence
 
-from casa_plugin.experiments.recipes import follow_budget
-from casa_plugin.experiments.stages import budget_flags
 
 #: ns-train flags that choose which checkpoints are kept, not what is optimised
 SAVE_FLAGS = ("--steps-per-save", "--save-only-latest-checkpoint")
@@ -57,17 +55,13 @@ def run_identity(status: Dict) -> Optional[str]:
                        "flags": sorted(flags.items())})
 
 
-def task_identity(row: Dict, seed: int, data: Path, recipe: str, iterations: Optional[int], resolution: int,
-                  extra: Sequence[str]) -> Optional[str]:
-    """:func:`run_identity` of a row x seed before it runs (None for a xi_constant_from row, whose flags depend on
-    another row's result): what makes two tasks one experiment."""
+def task_identity(row: Dict, seed: int, study) -> Optional[str]:
+    """:func:`run_identity` of a row x seed before it runs, with ``study``'s settings (a
+    :class:`~.study.StudySettings`); None for a xi_constant_from row, whose flags depend on another row's result:
+    what makes two tasks one experiment."""
     if row.get("xi_constant_from"):
         return None
-    flags = [*row["argv"], "--machine.seed", str(seed)]
-    if iterations is not None:
-        flags += [*budget_flags(iterations), "--steps-per-save", str(iterations)]
-    flags += list(extra)
-    flags += follow_budget(recipe, flags)  # as RowRun adds them
-    commands = [shlex.join(["casa", "train", "--method", row["method"], "--recipe", recipe, "--data", str(data)]),
-                shlex.join(["casa", "extract-mesh", "--resolution", str(resolution)])]
-    return run_identity({"method": row["method"], "commands": commands, "flags": flags})
+    commands = [shlex.join(["casa", "train", "--method", row["method"], "--recipe", study.recipe, "--data",
+                            str(study.data)]),
+                shlex.join(["casa", "extract-mesh", "--resolution", str(study.resolution)])]
+    return run_identity({"method": row["method"], "commands": commands, "flags": study.row_flags(row, seed)})
