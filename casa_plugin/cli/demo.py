@@ -25,14 +25,14 @@ from typing import Dict, List, Optional, Tuple
 from casa_plugin.run_folder import CONFIG_FILE, MESH_FILE, METRICS_FILE
 
 #: the components-table row the demo trains (its flags live in configs/ablation/components.toml): CALADT on
-#: MonoSDF's uniform prior weights, the CASA row that raised F where MonoSDF's mesh is already complete (`room`,
-#: `lounge`) and did not where it is not (`office`, `studio`; docs/results/README.md). The demo trains it with xi
-#: on the lattice and nerfstudio's default training seed, where the row pins per-sample xi and seed 0
+#: MonoSDF's uniform prior weights, the configuration the study recommends where MonoSDF's mesh is already complete
+#: (docs/results/README.md). The demo trains it with xi on the lattice and nerfstudio's default training seed, where
+#: the row pins per-sample xi and seed 0
 DEMO_ROW = "+CALADT (uniform priors)"
 #: the row the demo's result is set beside: MonoSDF as its users run it (docs/results/demo_reference.json)
 REFERENCE_ROW = "MonoSDF (uniform)"
 #: the ablation tables pin the paper's per-sample xi; the demo evaluates it on the lattice (exact at its corners,
-#: amortised; the training default) to stay within 15 minutes on 2 CPU cores (their costs: docs/performance.md)
+#: amortised; the training default), the cheaper of the two (their costs: docs/performance.md)
 DEMO_XI_POINTS = "lattice"
 
 

@@ -124,9 +124,14 @@ def own_run_folder(run_dir: Path, overwrite: bool = False, resume: bool = False,
 
 
 def train(config) -> Path:
-    """Train a parsed TrainerConfig in this process (nerfstudio's ``ns-train`` main); returns its config.yml."""
+    """Train a parsed TrainerConfig in this process (nerfstudio's ``ns-train`` main); returns its config.yml. casa
+    owns this process (``casa train``, ``casa demo``, the trainings of ``casa ablate``): the allocator keeps freed
+    memory (``casa_plugin.ns.host_memory``) unless ``CASA_MALLOC_TUNING=0``."""
     from nerfstudio.scripts.train import main as ns_train_main
 
+    from casa_plugin.ns.host_memory import keep_freed_memory
+
+    keep_freed_memory(by_default=True)
     ns_train_main(config)
     return config.get_base_dir() / CONFIG_FILE
 

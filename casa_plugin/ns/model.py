@@ -149,8 +149,9 @@ class CasaMonoSDFModel(NeuSModel):
     config: CasaMonoSDFModelConfig
 
     def populate_modules(self) -> None:
-        # CPU steps reuse their large temporaries instead of page-faulting fresh ones (host_memory)
-        keep_freed_memory()
+        # CPU steps reuse their large temporaries instead of page-faulting fresh ones (host_memory): in a process
+        # of nerfstudio's own commands only with CASA_MALLOC_TUNING=1 (casa's commands apply it at their start)
+        keep_freed_memory(by_default=False)
         with _offline_lpips(self.config.lpips_alexnet_weights):
             super().populate_modules()
         self.anneal_end = self.config.cos_anneal_end
