@@ -174,7 +174,9 @@ def write_table(table: Dict, statuses: Dict[str, List[Dict]], out: Path, header:
            "recorded before runs kept one).", "",
            "Commands (one row, one seed; the other seeds differ only in --machine.seed). Each training command "
            "lists every option that differs from the defaults of the code that ran it, so it reproduces the run "
-           "whatever the recipe files say later:", ""]
+           "whatever the recipe files say later. Those defaults are the paper's recipe (`--recipe paper` adds no "
+           "flag), so a setting at the paper's value appears in no command: the paper-literal rows' cosine normal "
+           "loss (0.003) and median-scaled L1 depth loss (0.005) among them:", ""]
     for row in table["rows"]:
         first = statuses[row["name"]][0] if statuses[row["name"]] else {}
         if first.get("commands"):
