@@ -50,6 +50,7 @@ CONFIGS = {
     "cpu": ("cpu", []),
     "paper": ("paper", []),
     "paper-128rays": ("paper", ["--pipeline.datamanager.train-num-rays-per-batch", "128"]),
+    "thin": ("thin", []),
 }
 
 

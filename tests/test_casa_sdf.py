@@ -226,12 +226,12 @@ def test_lambda_base_matched_equates_the_baselines_prior_mass(tiny_with_caches, 
     _, batch = full.pipeline.datamanager.next_train(50)
     model.field.set_progress(0.0)
     assert torch.allclose(model.prior_weights({}, batch).cpu(), torch.full((64,), model.lambda_base))
-    # written beside the run's config when there is a run folder
-    model.run_dir = tmp_path / "run"
+    # the model's records, which the trainer writes beside the run's config (casa_plugin.ns.trainer)
     model.setup_saua(full.pipeline.datamanager)
-    model._write_run_json("saua_mass.json", model.prior_mass_record)
-    on_disk = json.loads((tmp_path / "run" / "saua_mass.json").read_text())
-    assert on_disk["lambda_base"] == pytest.approx(model.lambda_base)
+    records = model.run_records()
+    assert list(records) == ["saua_mass.json"] and records["saua_mass.json"] is model.prior_mass_record
+    assert json.loads(json.dumps(records["saua_mass.json"]))["lambda_base"] == pytest.approx(model.lambda_base)
+    assert set(model.run_records(step=7)) == {"saua_mass.json", "caladt_xi.json"}
     # the paper's lambda_base: about 2 % of the baseline's mass on these maps (much less than 1)
     paper = harness("casa-sdf", tiny_with_caches, tmp_path, ["--pipeline.model.saua.schedule", "annealing",
                                                              "--pipeline.model.saua.lambda-base", "0.1",

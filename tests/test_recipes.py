@@ -73,6 +73,47 @@ def test_cpu_recipe_overrides():
     assert config_for("cpu", ["--max-num-iterations", "7"]).max_num_iterations == 7
 
 
+def test_thin_recipe_lifts_the_cpu_recipes_ceilings():
+    """The `thin` recipe: the cpu recipe's MLPs, rays and losses, a finer and larger hash grid (top level >= 1024
+    cells, 2^18 entries per level), more steps, and meshes at 512^3, which casa ablate takes from it."""
+    from casa_plugin.experiments.recipes import DEFAULT_MESH_RESOLUTION, mesh_resolution
+
+    cpu, thin = config_for("cpu"), config_for("thin")
+    f_cpu, f_thin = cpu.pipeline.model.sdf_field, thin.pipeline.model.sdf_field
+    assert f_thin.max_res >= 1024 > f_cpu.max_res and f_thin.log2_hashmap_size == 18 > f_cpu.log2_hashmap_size
+    assert (f_thin.num_layers, f_thin.hidden_dim, f_thin.hidden_dim_color) == (
+        f_cpu.num_layers, f_cpu.hidden_dim, f_cpu.hidden_dim_color)
+    assert thin.max_num_iterations == 2 * cpu.max_num_iterations
+    assert thin.pipeline.datamanager.train_num_rays_per_batch == cpu.pipeline.datamanager.train_num_rays_per_batch
+    assert thin.pipeline.model.normal_loss == cpu.pipeline.model.normal_loss
+    # its finest level has the top resolution (the host's level scalings, floored): 1024 cells, ~4 mm on `room`
+    from casa_plugin.core.hashgrid import level_scalings
+
+    assert float(level_scalings(f_thin.num_levels, f_thin.base_res, f_thin.max_res)[-1]) == pytest.approx(1024, abs=1)
+    assert mesh_resolution("thin") == 512 and mesh_resolution("cpu") == DEFAULT_MESH_RESOLUTION == 256
+
+
+def test_casa_ablate_extracts_at_the_recipes_mesh_resolution(tmp_path, monkeypatch):
+    from casa_plugin.cli import main
+    from casa_plugin.experiments import ablation
+
+    seen = {}
+
+    def run_tables(names, study, seeds, rows=None, runner=None):
+        seen["resolution"] = study.resolution
+        return []
+
+    monkeypatch.setattr(ablation, "run_tables", run_tables)
+    data = tmp_path / "scene"
+    data.mkdir()
+    (data / "meta_data.json").write_text("{}")
+    (data / "gt_mesh.ply").write_text("")
+    for recipe, flags, expected in (("thin", [], 512), ("cpu", [], 256), ("thin", ["--resolution", "128"], 128)):
+        assert main(["ablate", "--table", "components", "--data", str(data), "--recipe", recipe,
+                     "--output", str(tmp_path / "out"), *flags]) == 0
+        assert seen["resolution"] == expected, recipe
+
+
 @pytest.mark.parametrize("recipe, budget, expected", [
     ("cpu", 300, dict(max_steps=300, warm_up_end=12, cos_anneal_end=120, save=120, eval_image=120, eval_batch=120)),
     ("cpu", 10_000, dict(max_steps=10_000, warm_up_end=400, cos_anneal_end=4000, save=4000, eval_image=4000,

@@ -37,7 +37,8 @@ def add_parser(subparsers) -> None:
     p.add_argument("--recipe", default="cpu", help="training recipe from configs/ (default: %(default)s)")
     p.add_argument("--max-num-iterations", type=int, default=None, help="override the recipe's iterations")
     p.add_argument("--seeds", default="0", help="comma-separated seeds (default: %(default)s)")
-    p.add_argument("--resolution", type=int, default=256, help="marching-cubes grid (default: %(default)s)")
+    p.add_argument("--resolution", type=int, default=None,
+                   help="marching-cubes grid (default: the recipe's mesh_resolution, else 256)")
     p.add_argument("--output", type=Path, default=Path("ablation"), help="output folder (default: %(default)s)")
     p.add_argument("--set", dest="set_flags", action="append", default=[], metavar="KEY=VALUE",
                    help="an ns-train flag for every row, e.g. pipeline.model.saua.lambda-base=1.0 (repeatable)")
@@ -124,8 +125,11 @@ def run(args) -> int:
                               wait=not args.no_wait, cluster=args.submitit_cluster,
                               poll_s=30.0 if args.submitit_cluster == "slurm" else 1.0)
     try:
+        from casa_plugin.experiments.recipes import mesh_resolution
+
+        resolution = args.resolution if args.resolution is not None else mesh_resolution(args.recipe)
         study = StudySettings(data=args.data, out=args.output, recipe=args.recipe, iterations=args.max_num_iterations,
-                              resolution=args.resolution, extra=tuple(extra), curve_every=args.curve_every)
+                              resolution=resolution, extra=tuple(extra), curve_every=args.curve_every)
         runner = RunnerSettings(jobs=args.jobs, slurm=slurm, wait=args.wait, report_only=args.report_only)
         written = run_tables(names, study, seeds, rows=args.rows, runner=runner)
     except KeyboardInterrupt as err:  # Ctrl-C / SIGINT / SIGTERM to this runner, or a row whose child was interrupted

@@ -41,6 +41,19 @@ def load_recipe(name: str) -> Dict:
     return recipe
 
 
+#: the marching-cubes grid of a recipe without ``mesh_resolution`` (casa ablate, casa extract-mesh)
+DEFAULT_MESH_RESOLUTION = 256
+
+
+def mesh_resolution(name: str) -> int:
+    """The marching-cubes grid a study of recipe ``name`` extracts its meshes at: its ``mesh_resolution``, else
+    :data:`DEFAULT_MESH_RESOLUTION`."""
+    value = load_recipe(name).get("mesh_resolution", DEFAULT_MESH_RESOLUTION)
+    if not isinstance(value, int) or isinstance(value, bool) or value < 16:
+        raise ValueError(f"recipe '{name}': mesh_resolution must be an integer >= 16, got {value!r}")
+    return value
+
+
 def format_flag(value) -> str:
     """A TOML value as ns-train (tyro) reads it on the command line."""
     if isinstance(value, bool):

@@ -198,7 +198,6 @@ class CasaSDFModel(CasaMonoSDFModel):
         #: U_bar, the mean U_total over the training pixels (setup_saua; the early-strength schedule's uncertainty)
         self.mean_u_total: Optional[float] = None
         self.prior_mass_record: Optional[Dict] = None
-        self.run_dir: Optional[Path] = None
         #: the datamanager's lookup of a camera's SAUA maps (set by setup_saua): None, or camera -> maps or None
         self.camera_maps = None
 
@@ -220,8 +219,6 @@ class CasaSDFModel(CasaMonoSDFModel):
         trainer = training_callback_attributes.trainer
         if trainer is not None and getattr(trainer, "config", None) is not None:
             self.set_total_steps(trainer.config.max_num_iterations)
-        base_dir = getattr(trainer, "base_dir", None)
-        self.run_dir = Path(base_dir) if base_dir is not None else None
         if trainer is not None:
             print(f"casa-sdf: {prior_weighting(self.config)}", flush=True)
             for line in mechanisms_off(self.config):
@@ -234,11 +231,8 @@ class CasaSDFModel(CasaMonoSDFModel):
         pipeline = training_callback_attributes.pipeline
         if self.prior_mass_record is None:  # the pipeline's setup had no maps: now they are required
             self.setup_saua(getattr(pipeline, "datamanager", None), required=True)
-        self._write_run_json(SAUA_MASS_FILE, self.prior_mass_record)
         callbacks.append(TrainingCallback(where_to_run=[TrainingCallbackLocation.BEFORE_TRAIN_ITERATION],
                                           update_every_num_iters=1, func=self.update_to_step))
-        callbacks.append(TrainingCallback(where_to_run=[TrainingCallbackLocation.AFTER_TRAIN_ITERATION],
-                                          update_every_num_iters=1, func=self._write_xi_statistics))
         every = self.config.saua.histogram_every
         if every == 0:
             every = max(1, (self.total_steps or 1) // HISTOGRAMS_PER_RUN)
@@ -393,24 +387,15 @@ class CasaSDFModel(CasaMonoSDFModel):
                 "eps": cfg.eps, "threshold": cfg.threshold, "release_power": cfg.release_power,
                 "mean_u_total": self.mean_u_total}
 
-    def _write_run_json(self, name: str, record: Dict) -> None:
-        from nerfstudio.utils import comms
-
-        # multi-process training: the run folder's files come from rank 0 (as nerfstudio's checkpoints)
-        if self.run_dir is None or not comms.is_main_process():
-            return
-        from casa_plugin.fileio import atomic_write_json
-
-        self.run_dir.mkdir(parents=True, exist_ok=True)
-        atomic_write_json(self.run_dir / name, record)
-
-    def _write_xi_statistics(self, step: int) -> None:
-        """RUN_DIR/caladt_xi.json: the mean near-surface xi so far (every 100 steps and at the last step)."""
-        end = self.training_progress.end_step
-        last = end is not None and step + 1 >= end
-        if (step + 1) % 100 == 0 or last:
-            record = dict(self.field.xi_statistics(), step=int(step), signal=self.config.caladt.signal)
-            self._write_run_json(CALADT_XI_FILE, record)
+    def run_records(self, step: Optional[int] = None) -> Dict[str, Dict]:
+        """casa's records of this run, {file name: JSON object}, for the trainer to write into the run folder it owns
+        (casa_plugin.ns.trainer): SAUA's prior mass (SAUA_MASS_FILE) and, from step ``step`` on, the mean
+        near-surface xi so far (CALADT_XI_FILE)."""
+        records = {SAUA_MASS_FILE: self.prior_mass_record} if self.prior_mass_record is not None else {}
+        if step is not None:
+            records[CALADT_XI_FILE] = dict(self.field.xi_statistics(), step=int(step),
+                                           signal=self.config.caladt.signal)
+        return records
 
     def prior_weights(self, outputs: Dict[str, Tensor], batch: Dict[str, Tensor]) -> Optional[Tensor]:
         """w_prior(r, tau) per ray (R,), or None for the uniform schedule (w = 1, the baseline's code path)."""

@@ -100,11 +100,29 @@ class CasaTrainer(Trainer):
         # the run ends after its first step (0, or the one after a loaded checkpoint's) + its steps;
         # ``casa train --resume`` sets the end from the checkpoint (``RUN_END_KEY``) instead
         self.show_progress_to(self._start_step + int(self.config.max_num_iterations))
+        self._write_records()
         show_loss_in_progress()
         removed = remove_stale_temporaries(self.checkpoint_dir)
         if removed:
             CONSOLE.print(f"casa: removed {len(removed)} partial checkpoint file(s) an interrupted write left "
                           f"({', '.join(p.name for p in removed)})")
+
+    #: casa's records of a run (caladt_xi.json) are rewritten every this many steps and at the last one
+    RECORD_EVERY = 100
+
+    def _write_records(self, step: Optional[int] = None) -> None:
+        """Write the model's records of this run (``run_records``: saua_mass.json, and caladt_xi.json once steps
+        ran) into the run folder, which this trainer owns; from rank 0 only (as nerfstudio's checkpoints)."""
+        from nerfstudio.utils import comms
+
+        from casa_plugin.fileio import atomic_write_json
+
+        model = getattr(self.pipeline, "model", None)
+        if not hasattr(model, "run_records") or not comms.is_main_process():
+            return
+        for name, record in model.run_records(step).items():
+            Path(self.base_dir).mkdir(parents=True, exist_ok=True)
+            atomic_write_json(Path(self.base_dir) / name, record)
 
     def _forget_a_run_that_holds_nothing(self) -> None:
         """A training refused at its setup writes nothing: ``ns-train`` saved the run's config.yml before the trainer
@@ -192,6 +210,8 @@ class CasaTrainer(Trainer):
             if step % self.gradient_accumulation_steps[group] == self.gradient_accumulation_steps[group] - 1
         ]
         self.optimizers.optimizer_scaler_step_some(self.grad_scaler, needs_step)
+        if (step + 1) % self.RECORD_EVERY == 0 or step + 1 >= getattr(self, "run_end_step", step + 2):
+            self._write_records(step)
 
         if self.config.log_gradients:
             total_grad = 0
