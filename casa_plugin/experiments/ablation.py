@@ -51,7 +51,8 @@ from casa_plugin.experiments.output_lock import LOCK_FILE, LockHeld, OutputLock 
 from casa_plugin.experiments.provenance import run_provenance
 from casa_plugin.experiments.study import RunnerSettings, StudySettings
 from casa_plugin.fileio import atomic_write_json
-from casa_plugin.run_folder import CONFIG_FILE, MESH_FILE, METRICS_FILE, MODEL_DIR, SAUA_MASS_FILE, STATUS_FILE
+from casa_plugin.run_folder import (CALADT_XI_FILE, CONFIG_FILE, MESH_FILE, METRICS_FILE, MODEL_DIR, SAUA_MASS_FILE,
+                                    STATUS_FILE)
 
 #: per-face part labels of the GT mesh (casa synth writes them; casa eval --parts reads them)
 GT_PARTS_FILE = "gt_mesh_parts.npz"
@@ -303,7 +304,7 @@ class RowRun:
         """What the run folder says about the run: the reproducing command, prior mass, mean xi."""
         return {"reproduce": (_read_json(self.run_dir / COMMAND_FILE) or {}).get("command"),
                 "prior_mass": _read_json(self.run_dir / SAUA_MASS_FILE),
-                "caladt_xi": _read_json(self.run_dir / "caladt_xi.json")}
+                "caladt_xi": _read_json(self.run_dir / CALADT_XI_FILE)}
 
     def _curve(self, result: Dict) -> Optional[Dict]:
         """Every kept checkpoint but the last meshed and evaluated (``status["curve"]``); the failure, if any."""

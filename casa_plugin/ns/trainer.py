@@ -460,9 +460,11 @@ def _flags_of_run(checkpoint: Path) -> str:
     """How to train a model the checkpoint fits: its run's recorded command, when the run folder holds one."""
     import json
 
+    from casa_plugin.run_folder import COMMAND_FILE
+
     run_dir = Path(checkpoint).resolve().parent.parent
     try:
-        command = json.loads((run_dir / "casa_command.json").read_text()).get("command")
+        command = json.loads((run_dir / COMMAND_FILE).read_text()).get("command")
     except (OSError, ValueError, AttributeError):
         command = None
     if command:
