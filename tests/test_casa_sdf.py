@@ -231,7 +231,7 @@ def test_lambda_base_matched_equates_the_baselines_prior_mass(tiny_with_caches, 
     records = model.run_records()
     assert list(records) == ["saua_mass.json"] and records["saua_mass.json"] is model.prior_mass_record
     assert json.loads(json.dumps(records["saua_mass.json"]))["lambda_base"] == pytest.approx(model.lambda_base)
-    assert set(model.run_records(step=7)) == {"saua_mass.json", "caladt_xi.json"}
+    assert list(model.run_records(step=7)) == ["caladt_xi.json"]  # after a step: what changes, not the mass again
     # the paper's lambda_base: about 2 % of the baseline's mass on these maps (much less than 1)
     paper = harness("casa-sdf", tiny_with_caches, tmp_path, ["--pipeline.model.saua.schedule", "annealing",
                                                              "--pipeline.model.saua.lambda-base", "0.1",

@@ -389,13 +389,11 @@ class CasaSDFModel(CasaMonoSDFModel):
 
     def run_records(self, step: Optional[int] = None) -> Dict[str, Dict]:
         """casa's records of this run, {file name: JSON object}, for the trainer to write into the run folder it owns
-        (casa_plugin.ns.trainer): SAUA's prior mass (SAUA_MASS_FILE) and, from step ``step`` on, the mean
-        near-surface xi so far (CALADT_XI_FILE)."""
-        records = {SAUA_MASS_FILE: self.prior_mass_record} if self.prior_mass_record is not None else {}
+        (casa_plugin.ns.trainer): at setup (``step`` None) SAUA's prior mass (SAUA_MASS_FILE), which does not change;
+        after step ``step``, the mean near-surface xi so far (CALADT_XI_FILE)."""
         if step is not None:
-            records[CALADT_XI_FILE] = dict(self.field.xi_statistics(), step=int(step),
-                                           signal=self.config.caladt.signal)
-        return records
+            return {CALADT_XI_FILE: dict(self.field.xi_statistics(), step=int(step), signal=self.config.caladt.signal)}
+        return {SAUA_MASS_FILE: self.prior_mass_record} if self.prior_mass_record is not None else {}
 
     def prior_weights(self, outputs: Dict[str, Tensor], batch: Dict[str, Tensor]) -> Optional[Tensor]:
         """w_prior(r, tau) per ray (R,), or None for the uniform schedule (w = 1, the baseline's code path)."""

@@ -101,18 +101,27 @@ class CasaTrainer(Trainer):
         # ``casa train --resume`` sets the end from the checkpoint (``RUN_END_KEY``) instead
         self.show_progress_to(self._start_step + int(self.config.max_num_iterations))
         self._write_records()
+        from nerfstudio.engine.callbacks import TrainingCallback, TrainingCallbackLocation
+
+        self.callbacks.append(TrainingCallback(where_to_run=[TrainingCallbackLocation.AFTER_TRAIN_ITERATION],
+                                               update_every_num_iters=1, func=self._record_step))
         show_loss_in_progress()
         removed = remove_stale_temporaries(self.checkpoint_dir)
         if removed:
             CONSOLE.print(f"casa: removed {len(removed)} partial checkpoint file(s) an interrupted write left "
                           f"({', '.join(p.name for p in removed)})")
 
-    #: casa's records of a run (caladt_xi.json) are rewritten every this many steps and at the last one
+    #: casa's records of a run's steps (caladt_xi.json) are rewritten every this many steps and at the last one
     RECORD_EVERY = 100
 
+    def _record_step(self, step: int) -> None:
+        if (step + 1) % self.RECORD_EVERY == 0 or step + 1 >= self.run_end_step:
+            self._write_records(step)
+
     def _write_records(self, step: Optional[int] = None) -> None:
-        """Write the model's records of this run (``run_records``: saua_mass.json, and caladt_xi.json once steps
-        ran) into the run folder, which this trainer owns; from rank 0 only (as nerfstudio's checkpoints)."""
+        """Write the model's records of this run into the run folder, which this trainer owns (``run_records``:
+        saua_mass.json at setup, caladt_xi.json after step ``step``); from rank 0 only (as nerfstudio's
+        checkpoints)."""
         from nerfstudio.utils import comms
 
         from casa_plugin.fileio import atomic_write_json
@@ -210,8 +219,6 @@ class CasaTrainer(Trainer):
             if step % self.gradient_accumulation_steps[group] == self.gradient_accumulation_steps[group] - 1
         ]
         self.optimizers.optimizer_scaler_step_some(self.grad_scaler, needs_step)
-        if (step + 1) % self.RECORD_EVERY == 0 or step + 1 >= getattr(self, "run_end_step", step + 2):
-            self._write_records(step)
 
         if self.config.log_gradients:
             total_grad = 0
