@@ -93,7 +93,7 @@ def test_thin_recipe_lifts_the_cpu_recipes_ceilings():
     assert mesh_resolution("thin") == 512 and mesh_resolution("cpu") == DEFAULT_MESH_RESOLUTION == 256
 
 
-def test_casa_ablate_extracts_at_the_recipes_mesh_resolution(tmp_path, monkeypatch):
+def test_casa_ablate_extracts_at_the_recipes_mesh_resolution(tmp_path, monkeypatch, capsys):
     from casa_plugin.cli import main
     from casa_plugin.experiments import ablation
 
@@ -112,6 +112,15 @@ def test_casa_ablate_extracts_at_the_recipes_mesh_resolution(tmp_path, monkeypat
         assert main(["ablate", "--table", "components", "--data", str(data), "--recipe", recipe,
                      "--output", str(tmp_path / "out"), *flags]) == 0
         assert seen["resolution"] == expected, recipe
+    # a recipe whose mesh_resolution is no grid size: one line naming the file and the way out
+    from casa_plugin.experiments import recipes
+
+    real = recipes.load_recipe
+    monkeypatch.setattr(recipes, "load_recipe", lambda name: dict(real(name), mesh_resolution="fine"))
+    seen.clear()
+    assert main(["ablate", "--table", "components", "--data", str(data), "--recipe", "thin",
+                 "--output", str(tmp_path / "out")]) == 2
+    assert "mesh_resolution must be an integer" in capsys.readouterr().err and not seen
 
 
 @pytest.mark.parametrize("recipe, budget, expected", [

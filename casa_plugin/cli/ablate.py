@@ -127,7 +127,10 @@ def run(args) -> int:
     try:
         from casa_plugin.experiments.recipes import mesh_resolution
 
-        resolution = args.resolution if args.resolution is not None else mesh_resolution(args.recipe)
+        try:
+            resolution = args.resolution if args.resolution is not None else mesh_resolution(args.recipe)
+        except ValueError as err:  # a recipe file's mesh_resolution that is not a grid size
+            raise CasaError(f"{err}; fix configs/{args.recipe}.toml or pass --resolution N") from None
         study = StudySettings(data=args.data, out=args.output, recipe=args.recipe, iterations=args.max_num_iterations,
                               resolution=resolution, extra=tuple(extra), curve_every=args.curve_every)
         runner = RunnerSettings(jobs=args.jobs, slurm=slurm, wait=args.wait, report_only=args.report_only)
